@@ -1,0 +1,53 @@
+"""particlejax: a differentiable particle system with constraints, in JAX.
+
+Point masses moved by forces and held by constraints enforced with Lagrange
+multipliers (Witkin and Baraff, "Physically Based Modeling"), integrated by diffrax.
+"""
+
+from .constraints import Constraint, Implicit, LocalConstraint, OnCircle, OnSurface, Pin, Rod
+from .diagnostics import energy, kinetic_energy, potential_energy, project, violation
+from .dynamics import acceleration, applied_force, constraint_force, solve_info, vector_field
+from .forces import Drag, Force, Gravity, NBodyGravity, Potential, Springs
+from .integrate import RK4, SimulationError, simulate
+from .multipliers import CG, Baumgarte, Dense, MultiplierSolver
+from .scene import Scene
+from .state import State, Status, Trajectory
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "CG",
+    "RK4",
+    "Baumgarte",
+    "Constraint",
+    "Dense",
+    "Drag",
+    "Force",
+    "Gravity",
+    "Implicit",
+    "LocalConstraint",
+    "MultiplierSolver",
+    "NBodyGravity",
+    "OnCircle",
+    "OnSurface",
+    "Pin",
+    "Potential",
+    "Rod",
+    "Scene",
+    "SimulationError",
+    "Springs",
+    "State",
+    "Status",
+    "Trajectory",
+    "acceleration",
+    "applied_force",
+    "constraint_force",
+    "energy",
+    "kinetic_energy",
+    "potential_energy",
+    "project",
+    "simulate",
+    "solve_info",
+    "vector_field",
+    "violation",
+]

@@ -1,0 +1,111 @@
+"""Argument checks shared by the constructors: convert, then fail early and clearly.
+
+Values are only inspected when they are concrete; under `jax.jit` a constructor sees
+tracers and checks shapes alone (values are then guarded inside the rollout).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+
+def concrete(x) -> bool:
+    """True when `x` holds values we can look at (not a tracer)."""
+    return not isinstance(x, jax.core.Tracer)
+
+
+def _kind(name: str, x) -> np.dtype:
+    try:
+        dtype = jnp.asarray(x).dtype if not hasattr(x, "dtype") else np.dtype(x.dtype)
+    except (TypeError, ValueError) as e:
+        raise TypeError(f"{name}: expected an array of numbers, got {x!r}") from e
+    return dtype
+
+
+def as_float(name: str, x, *, ndim: int | tuple[int, ...] | None = None, finite=True):
+    """`x` as a float array (default float dtype), checked for rank and finiteness."""
+    if isinstance(x, (str, bytes)) or x is None:
+        raise TypeError(f"{name}: expected an array of numbers, got {x!r}")
+    dtype = _kind(name, x)
+    if dtype == np.bool_ or dtype.kind not in "biuf":
+        raise TypeError(f"{name}: expected real numbers, got dtype {dtype}")
+    float_dtype = dtype if dtype.kind == "f" else jnp.result_type(float)
+    arr = jnp.asarray(x, dtype=float_dtype)
+    _check_ndim(name, arr, ndim)
+    if finite and concrete(arr) and arr.size and not bool(jnp.all(jnp.isfinite(arr))):
+        raise ValueError(f"{name}: must be finite, got {np.asarray(arr)}")
+    return arr
+
+
+def as_index(name: str, x, *, ndim: int | tuple[int, ...] = 1):
+    """`x` as an int32 index array; floats and bools are refused, not rounded."""
+    if isinstance(x, (str, bytes)) or x is None:
+        raise TypeError(f"{name}: expected an array of particle indices, got {x!r}")
+    dtype = _kind(name, x)
+    if dtype == np.bool_ or dtype.kind not in "iu":
+        if dtype.kind == "f" and np.size(x) == 0:
+            dtype = np.dtype(np.int32)  # an empty list arrives as float
+        else:
+            raise TypeError(f"{name}: particle indices must be integers, got {dtype}")
+    arr = jnp.asarray(x, dtype=jnp.int32)
+    _check_ndim(name, arr, ndim)
+    if concrete(arr) and arr.size and int(jnp.min(arr)) < 0:
+        raise ValueError(f"{name}: particle indices must be >= 0, got {np.asarray(arr)}")
+    return arr
+
+
+def check_range(name: str, index, n: int) -> None:
+    """Indices must address one of the scene's `n` particles."""
+    if concrete(index) and index.size and int(jnp.max(index)) >= n:
+        raise ValueError(
+            f"{name}: particle index {int(jnp.max(index))} out of range for a scene "
+            f"of {n} particles (valid: 0..{n - 1})"
+        )
+
+
+def check_positive(name: str, x, *, allow_inf: bool = False) -> None:
+    if not concrete(x) or not x.size:
+        return
+    if bool(jnp.any(jnp.isnan(x))):
+        raise ValueError(f"{name}: must not be NaN, got {np.asarray(x)}")
+    if not allow_inf and not bool(jnp.all(jnp.isfinite(x))):
+        raise ValueError(f"{name}: must be finite, got {np.asarray(x)}")
+    if not bool(jnp.all(x > 0)):
+        raise ValueError(f"{name}: must be > 0, got {np.asarray(x)}")
+
+
+def check_nonnegative(name: str, x) -> None:
+    if concrete(x) and x.size and not bool(jnp.all(x >= 0)):
+        raise ValueError(f"{name}: must be >= 0, got {np.asarray(x)}")
+
+
+def broadcast(name: str, x, shape: tuple[int, ...], what: str):
+    """Broadcast a per-element parameter to `shape`, or say which shapes would do."""
+    try:
+        return jnp.broadcast_to(x, shape)
+    except ValueError:
+        raise ValueError(
+            f"{name}: shape {tuple(x.shape)} does not match {what} {shape}"
+        ) from None
+
+
+def per_element(name: str, x, shape: tuple[int, ...], what: str, *, positive=False):
+    """A parameter given once or once per element, as a float array of `shape`,
+    checked >= 0 (or > 0)."""
+    x = as_float(name, x, ndim=(0, len(shape)))
+    x = broadcast(name, x, shape, f"the number of {what}")
+    (check_positive if positive else check_nonnegative)(name, x)
+    return x
+
+
+def _check_ndim(name, arr, ndim):
+    if ndim is None:
+        return
+    allowed = (ndim,) if isinstance(ndim, int) else ndim
+    if arr.ndim not in allowed:
+        want = " or ".join(str(a) for a in allowed)
+        raise ValueError(
+            f"{name}: expected {want} dimension(s), got shape {tuple(arr.shape)}"
+        )

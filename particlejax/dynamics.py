@@ -1,0 +1,69 @@
+"""Equations of motion: dq/dt = v, dv/dt = W (Q + Qc).
+
+Q is the sum of the scene's forces; Qc = J^T lam the constraint force from the
+multiplier system. A scene without constraints never builds or solves it.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax.numpy as jnp
+from jaxtyping import Array, Float
+
+from .multipliers import Info, multipliers
+from .scene import Scene
+from .state import State
+
+
+def applied_force(scene: Scene, t, state: State) -> Float[Array, "n d"]:
+    """Q = the sum of the scene's forces, shape (n, d)."""
+    Q = jnp.zeros_like(state.q)
+    for force in scene.forces:
+        Q = Q + force.force(t, state.q, state.v, scene.mass)
+    return Q
+
+
+def _solve(scene: Scene, t, state: State):
+    """(Q, Qc, Info): applied and constraint forces, shape (n, d) each."""
+    Q = applied_force(scene, t, state)
+    w = scene.inverse_mass
+    if not scene.constraints:
+        return Q, jnp.zeros_like(Q), Info(jnp.array(0))
+    lam, jac, info = multipliers(
+        scene.constraints, scene.solver, scene.feedback, w, state.q, state.v, Q
+    )
+    return Q, jac.rmv(lam), info
+
+
+def constraint_force(scene: Scene, t, state: State) -> Float[Array, "n d"]:
+    """Qc = J^T lam, shape (n, d): what the constraints add to the forces."""
+    return _solve(scene, t, state)[1]
+
+
+def acceleration(scene: Scene, t, state: State) -> Float[Array, "n d"]:
+    """dv/dt = W (Q + Qc), shape (n, d); zero for immovable particles."""
+    Q, Qc, _ = _solve(scene, t, state)
+    return scene.inverse_mass[:, None] * (Q + Qc)
+
+
+def solve_info(scene: Scene, t, state: State) -> Info:
+    """The multiplier solve's report (e.g. CG iterations) at one state."""
+    return _solve(scene, t, state)[2]
+
+
+class VectorField(eqx.Module):
+    """f(t, y, args) = State(v, a) for `diffrax.ODETerm`; y is a `pj.State`.
+
+    A module, not a closure, so the scene's parameters are leaves of the term and
+    every diffrax adjoint reaches them.
+    """
+
+    scene: Scene
+
+    def __call__(self, t, y: State, args=None) -> State:
+        return State(y.v, acceleration(self.scene, t, y))
+
+
+def vector_field(scene: Scene) -> VectorField:
+    """The ODE of `scene` as a diffrax vector field over `pj.State`."""
+    return VectorField(scene)

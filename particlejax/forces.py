@@ -1,0 +1,207 @@
+"""Forces: vectorised blocks, one object for any number of springs or bodies.
+
+A force gives `force(t, q, v, mass) -> (n, d)`; a conservative one also gives
+`potential(q, mass) -> ()`, so `pj.energy` can add the potentials up. Every numeric
+field is an array leaf, so `jax.grad` reaches it.
+"""
+
+from __future__ import annotations
+
+import abc
+from collections.abc import Callable
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Float, Int
+
+from . import _checks
+from ._util import as_callable, finite_mass, safe_norm
+
+
+class Force(eqx.Module):
+    """Base class. Subclasses implement `force` and, if conservative, `potential`."""
+
+    @abc.abstractmethod
+    def force(self, t, q, v, mass) -> Float[Array, "n d"]:
+        """The generalised force on every particle.
+
+        t: time, shape (). q, v: positions and velocities, shape (n, d).
+        mass: shape (n,), `inf` for immovable particles.
+        """
+
+    def potential(self, q, mass) -> Float[Array, ""] | None:
+        """Potential energy, shape (); None for forces without one (drag)."""
+        return None
+
+    def check(self, n: int, d: int | None = None) -> None:
+        """Raise ValueError if the block does not fit a scene of n particles in d
+        dimensions (d = None: before the dimension is known, indices only)."""
+
+
+class Gravity(Force):
+    """Uniform gravitational acceleration: F_i = m_i g, U = -sum_i m_i g . q_i.
+
+    g: acceleration, shape (d,). Immovable particles feel none.
+    """
+
+    g: Float[Array, " d"]
+
+    def __init__(self, g=(0.0, -9.81)):
+        self.g = _checks.as_float("g", g, ndim=1)
+
+    def force(self, t, q, v, mass):
+        return finite_mass(mass)[:, None] * self.g
+
+    def potential(self, q, mass):
+        return -jnp.sum(finite_mass(mass) * (q @ self.g))
+
+    def check(self, n, d=None):
+        if d is not None and self.g.shape != (d,):
+            raise ValueError(
+                f"Gravity.g: shape {tuple(self.g.shape)} does not match the scene's "
+                f"dimension d = {d}"
+            )
+
+
+class Drag(Force):
+    """Viscous drag F_i = -kd v_i.
+
+    kd: drag coefficient >= 0, shape () or (n,).
+    """
+
+    kd: Float[Array, "*n"]
+
+    def __init__(self, kd=0.1):
+        self.kd = _checks.as_float("kd", kd, ndim=(0, 1))
+        _checks.check_nonnegative("Drag.kd", self.kd)
+
+    def force(self, t, q, v, mass):
+        kd = self.kd if self.kd.ndim == 0 else self.kd[:, None]
+        return -kd * v
+
+    def check(self, n, d=None):
+        if self.kd.ndim == 1 and self.kd.shape != (n,):
+            raise ValueError(
+                f"Drag.kd: shape {tuple(self.kd.shape)} must be () or ({n},)"
+            )
+
+
+class Springs(Force):
+    """Damped springs between particles i[k] and j[k] (Witkin and Baraff):
+
+        l = q_i - q_j,  F_i = -[ks (|l| - rest) + kd (l_dot . l) / |l|] l / |l|,
+        F_j = -F_i,     U = sum_k ks/2 (|l| - rest)^2.
+
+    i, j: particle indices, shape (s,). rest: rest lengths >= 0, shape (s,) or ().
+    ks: stiffness >= 0, shape (s,) or (). kd: damping >= 0, shape (s,) or ().
+    A spring whose ends coincide has no direction and pushes nothing (finite, and
+    so is its derivative).
+    """
+
+    i: Int[Array, " s"]
+    j: Int[Array, " s"]
+    rest: Float[Array, " s"]
+    ks: Float[Array, " s"]
+    kd: Float[Array, " s"]
+
+    def __init__(self, i, j, rest, ks, kd=0.0):
+        self.i = _checks.as_index("Springs.i", i)
+        self.j = _checks.as_index("Springs.j", j)
+        s = (self.i.shape[0],)
+        if self.j.shape != s:
+            raise ValueError(
+                f"Springs.j: shape {tuple(self.j.shape)} must match Springs.i {s}"
+            )
+        self.rest = _checks.per_element("Springs.rest", rest, s, "springs")
+        self.ks = _checks.per_element("Springs.ks", ks, s, "springs")
+        self.kd = _checks.per_element("Springs.kd", kd, s, "springs")
+
+    def _extension(self, q):
+        l = q[self.i] - q[self.j]
+        length = safe_norm(l)
+        unit = l / jnp.where(length > 0, length, 1.0)[:, None]
+        return l, length, unit
+
+    def force(self, t, q, v, mass):
+        _, length, unit = self._extension(q)
+        rate = jnp.sum((v[self.i] - v[self.j]) * unit, axis=-1)
+        f = -(self.ks * (length - self.rest) + self.kd * rate)[:, None] * unit
+        return jnp.zeros_like(q).at[self.i].add(f).at[self.j].add(-f)
+
+    def potential(self, q, mass):
+        _, length, _ = self._extension(q)
+        return 0.5 * jnp.sum(self.ks * (length - self.rest) ** 2)
+
+    def check(self, n, d=None):
+        _checks.check_range("Springs.i", self.i, n)
+        _checks.check_range("Springs.j", self.j, n)
+        if _checks.concrete(self.i) and bool(jnp.any(self.i == self.j)):
+            k = int(jnp.argmax(self.i == self.j))
+            raise ValueError(f"Springs: spring {k} joins particle {int(self.i[k])} to itself")
+
+
+class NBodyGravity(Force):
+    """Newtonian attraction between every pair of particles, O(n^2):
+
+        F_i = sum_j G m_i m_j (q_j - q_i) / (|q_j - q_i|^2 + softening^2)^(3/2),
+        U = -sum_{i<j} G m_i m_j / sqrt(|q_j - q_i|^2 + softening^2).
+
+    G: gravitational constant > 0, shape (). softening: length >= 0, shape ().
+    Immovable (infinite-mass) particles neither attract nor are attracted; give a
+    fixed attractor a large finite mass instead.
+    """
+
+    G: Float[Array, ""]
+    softening: Float[Array, ""]
+
+    def __init__(self, G=1.0, softening=0.0):
+        self.G = _checks.as_float("NBodyGravity.G", G, ndim=0)
+        self.softening = _checks.as_float("NBodyGravity.softening", softening, ndim=0)
+        _checks.check_positive("NBodyGravity.G", self.G)
+        _checks.check_nonnegative("NBodyGravity.softening", self.softening)
+
+    def _pairs(self, q, mass):
+        m = finite_mass(mass)
+        r = q[None, :, :] - q[:, None, :]  # r[i, j] = q_j - q_i
+        n = q.shape[0]
+        other = ~jnp.eye(n, dtype=bool)
+        d2 = jnp.sum(r * r, axis=-1) + self.softening**2
+        d2 = jnp.where(other, d2, 1.0)  # the self-pair never divides by zero
+        mm = jnp.where(other, self.G * m[:, None] * m[None, :], 0.0)
+        return r, d2, mm
+
+    def force(self, t, q, v, mass):
+        r, d2, mm = self._pairs(q, mass)
+        return jnp.sum((mm / (d2 * jnp.sqrt(d2)))[..., None] * r, axis=1)
+
+    def potential(self, q, mass):
+        _, d2, mm = self._pairs(q, mass)
+        return -0.5 * jnp.sum(mm / jnp.sqrt(d2))
+
+
+class Potential(Force):
+    """A force from any energy: F = -grad U(q), U: (n, d) -> scalar.
+
+    U: a jnp function; to let `jax.grad` reach its parameters, make U an
+    `eqx.Module` with those parameters as fields (a closure hides them).
+    """
+
+    U: Callable
+
+    def __init__(self, U):
+        self.U = as_callable("Potential.U", U)
+
+    def force(self, t, q, v, mass):
+        return -jax.grad(self.U)(q)
+
+    def potential(self, q, mass):
+        return self.U(q)
+
+    def check(self, n, d=None):
+        if d is None:
+            return
+        q = jax.ShapeDtypeStruct((n, d), jnp.result_type(float))
+        shape = jax.eval_shape(self.U, q).shape
+        if shape != ():
+            raise ValueError(f"Potential.U must return a scalar, got shape {shape}")

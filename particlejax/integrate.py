@@ -1,0 +1,280 @@
+"""Rollouts: the scene's vector field integrated by diffrax.
+
+    Scene + State -> VectorField -> diffrax.diffeqsolve -> Trajectory (+ Status)
+
+`RK4` is the one solver written here, as a Butcher tableau: diffrax has no classic
+fourth-order Runge-Kutta. Everything else (Euler, Midpoint, Heun, Tsit5, Dopri8 with
+a PIDController, Kvaerno5, ...) is diffrax's own and goes through the same call.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from typing import ClassVar
+
+import diffrax
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optimistix as optx
+
+from . import _checks
+from .dynamics import vector_field
+from .multipliers import linearize
+from .scene import Scene
+from .state import MAX_STEPS, NONFINITE, OK, SOLVER_FAILED, State, Status, Trajectory
+
+_rk4_tableau = diffrax.ButcherTableau(
+    c=np.array([0.5, 0.5, 1.0]),
+    b_sol=np.array([1 / 6, 1 / 3, 1 / 3, 1 / 6]),
+    b_error=np.zeros(4),
+    a_lower=(np.array([0.5]), np.array([0.0, 0.5]), np.array([0.0, 0.0, 1.0])),
+)
+
+
+class RK4(diffrax.AbstractERK):
+    """Classic fourth-order Runge-Kutta, 4 stages, for fixed steps.
+
+    It has no embedded error estimate, so it does not drive an adaptive step-size
+    controller. Dense output is third-order Hermite.
+    """
+
+    tableau: ClassVar[diffrax.ButcherTableau] = _rk4_tableau
+    interpolation_cls: ClassVar[Callable[..., diffrax.AbstractLocalInterpolation]] = (
+        diffrax.ThirdOrderHermitePolynomialInterpolation.from_k
+    )
+
+    def order(self, terms):
+        return 4
+
+
+class SimulationError(RuntimeError):
+    """A rollout failed: the message names the time, the step and the reason."""
+
+
+def _number(name: str, x, *, positive=True) -> float:
+    if isinstance(x, jax.core.Tracer):
+        raise TypeError(
+            f"{name}: must be a concrete number, not a traced value (it fixes the "
+            "number of steps and the trajectory's length); close over it instead "
+            "of passing it through jax.jit or jax.grad"
+        )
+    try:
+        value = float(x)
+    except (TypeError, ValueError):
+        raise TypeError(f"{name}: expected a number, got {x!r}") from None
+    if not math.isfinite(value) or (positive and value <= 0):
+        raise ValueError(f"{name}: must be a finite number > 0, got {x!r}")
+    return value
+
+
+def _manifold_tolerance(q, v):
+    eps = jnp.finfo(q.dtype).eps
+    scale = 1 + jnp.max(jnp.abs(q), initial=0.0)
+    return 1e3 * eps * scale, 1e3 * eps * (scale + jnp.max(jnp.abs(v), initial=0.0))
+
+
+def _check_on_manifold(scene: Scene, state: State, tol):
+    """Refuse a state off C = 0 or J v = 0, pointing to pj.project."""
+    if not scene.constraints:
+        return state
+    jac = linearize(scene.constraints, state.q, state.v)
+    if jac.m == 0:
+        return state
+    c, cdot = jnp.max(jnp.abs(jac.C)), jnp.max(jnp.abs(jac.Cdot))
+    tol_c, tol_cdot = _manifold_tolerance(state.q, state.v) if tol is None else (tol, tol)
+    bad = (c > tol_c) | (cdot > tol_cdot)
+    hint = (
+        "the initial state is off the constraint manifold (|C| or |J v| above "
+        "tolerance); call pj.project(scene, state) first, or pass a larger manifold_tol"
+    )
+    if _checks.concrete(bad):
+        if bool(bad):
+            raise ValueError(
+                f"state0: {hint}: max |C| = {float(c):.3g} (tolerance "
+                f"{float(tol_c):.3g}), max |J v| = {float(cdot):.3g} (tolerance "
+                f"{float(tol_cdot):.3g})"
+            )
+        return state
+    return eqx.error_if(state, bad, f"particlejax.simulate: {hint}")
+
+
+def _nonfinite(t, y, args, **kwargs):
+    leaves = jax.tree_util.tree_leaves(y)
+    return jnp.logical_not(jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in leaves])))
+
+
+def _with_tolerances(solver, controller, dtype):
+    """Implicit solvers take their Newton tolerances from an adaptive controller; at
+    fixed steps give them tolerances of the dtype instead."""
+    if not isinstance(solver, diffrax.AbstractImplicitSolver) or not isinstance(
+        controller, diffrax.ConstantStepSize
+    ):
+        return solver
+    finder = solver.root_finder
+    if isinstance(finder.rtol, (int, float, jax.Array)):
+        return solver  # the caller set them
+    tol = float(jnp.finfo(dtype).eps) ** 0.5  # the chord iteration stalls tighter
+    return eqx.tree_at(
+        lambda s: (s.root_finder.rtol, s.root_finder.atol, s.root_finder.norm),
+        solver,
+        (tol, tol, optx.max_norm),
+    )
+
+
+@eqx.filter_jit
+def _rollout(scene, state0, t0, t1, dt, solver, controller, save_every, n_save,
+             max_steps, adjoint, progress_meter, diffrax_options):
+    term = diffrax.ODETerm(vector_field(scene))
+    if isinstance(controller, diffrax.ConstantStepSize):
+        # Save every k-th step itself: exact values, no interpolation.
+        rows = diffrax.SubSaveAt(t0=True, steps=save_every, t1=True)
+    else:
+        rows = diffrax.SubSaveAt(ts=jnp.minimum(t0 + dt * save_every * jnp.arange(n_save), t1))
+    saveat = diffrax.SaveAt(subs=(rows, diffrax.SubSaveAt(t1=True)))
+    sol = diffrax.diffeqsolve(
+        term,
+        solver,
+        t0,
+        t1,
+        dt,
+        state0,
+        saveat=saveat,
+        stepsize_controller=controller,
+        adjoint=adjoint,
+        event=diffrax.Event(_nonfinite),
+        max_steps=max_steps,
+        throw=False,
+        progress_meter=progress_meter,
+        **diffrax_options,
+    )
+    (ts, ts_end), (ys, y_end) = sol.ts, sol.ys
+    result = sol.result
+    code = jnp.where(
+        result == diffrax.RESULTS.successful,
+        OK,
+        jnp.where(
+            result == diffrax.RESULTS.event_occurred,
+            NONFINITE,
+            jnp.where(result == diffrax.RESULTS.max_steps_reached, MAX_STEPS, SOLVER_FAILED),
+        ),
+    )
+    status = Status(code=code, t=ts_end[0], steps=sol.stats["num_steps"])
+    return Trajectory(ts[:n_save], ys.q[:n_save], ys.v[:n_save], status)
+
+
+def _message(status: Status, dt: float) -> str:
+    t, steps, code = float(status.t), int(status.steps), int(status.code)
+    what = {
+        NONFINITE: f"the state became non-finite (NaN or inf) at t = {t:.6g} "
+        f"(step {steps}): the integration blew up. Try a smaller dt than {dt:g} or "
+        "an implicit solver such as diffrax.Kvaerno5()",
+        MAX_STEPS: f"the solver took max_steps = {steps} steps and stopped at "
+        f"t = {t:.6g} before t1; raise max_steps or loosen the tolerances",
+        SOLVER_FAILED: f"the ODE solver failed at t = {t:.6g} (step {steps}): the "
+        "step size collapsed or a nonlinear solve did not converge; try a smaller "
+        "dt, looser tolerances or an implicit solver",
+    }[code]
+    return (
+        f"particlejax.simulate: {what}. Pass throw=False to keep the trajectory up "
+        "to the failure (trajectory.completed())."
+    )
+
+
+def simulate(
+    scene: Scene,
+    state0: State,
+    t1: float,
+    dt: float,
+    *,
+    solver: diffrax.AbstractSolver | None = None,
+    save_every: int = 1,
+    throw: bool = True,
+    t0: float = 0.0,
+    stepsize_controller: diffrax.AbstractStepSizeController | None = None,
+    max_steps: int | None = None,
+    progress: bool = False,
+    adjoint: diffrax.AbstractAdjoint | None = None,
+    manifold_tol: float | None = None,
+    **diffrax_options,
+) -> Trajectory:
+    """Integrate `scene` from `state0` over [t0, t1].
+
+    scene: the `pj.Scene`.  state0: the initial `pj.State`, q and v of shape (n, d),
+    on the constraint manifold (see `pj.project`).
+    t1: final time.  dt: the step (the initial step for an adaptive controller).
+    solver: any diffrax ODE solver; default `pj.RK4()`.
+    save_every: keep every k-th step (with an adaptive controller: a grid of
+    spacing save_every * dt, by dense interpolation). t1 is always kept.
+    throw: raise `SimulationError` (naming the time) if the state turns non-finite
+    or the solver fails; with throw=False the trajectory keeps the rows computed
+    before the failure (later rows are inf) and `trajectory.status` says when and
+    why it stopped.
+    stepsize_controller: default `diffrax.ConstantStepSize()`;
+    e.g. `diffrax.PIDController(rtol, atol)` with `diffrax.Tsit5()`.
+    max_steps: step cap; default: the number of fixed steps, or 100,000 adaptive.
+    progress: show a tqdm progress bar (diffrax.TqdmProgressMeter).
+    adjoint: diffrax adjoint for reverse mode; default checkpointed recursion
+    (diffrax.RecursiveCheckpointAdjoint), which bounds memory.
+    manifold_tol: the |C| and |J v| above which state0 is refused; default a few
+    hundred ulps of the state's scale.
+    diffrax_options: passed on to `diffrax.diffeqsolve`.
+
+    Returns a `pj.Trajectory` with t (T,), q and v (T, n, d). Usable inside
+    `jax.jit`, `jax.vmap` and `jax.grad` (t0, t1, dt, save_every are then Python
+    numbers closed over, since they fix the trajectory's length).
+    """
+    if not isinstance(scene, Scene):
+        raise TypeError(f"scene: expected a pj.Scene, got {type(scene).__name__}")
+    scene.check_state(state0)
+    t0 = _number("t0", t0, positive=False)
+    t1 = _number("t1", t1)
+    dt = _number("dt", dt)
+    if t1 <= t0:
+        raise ValueError(f"t1: must be > t0 = {t0}, got {t1}")
+    if not isinstance(save_every, (int, np.integer)) or save_every < 1:
+        raise ValueError(f"save_every: must be an int >= 1, got {save_every!r}")
+    if _checks.concrete(state0.q):
+        for name, x in (("state0.q", state0.q), ("state0.v", state0.v)):
+            if not bool(jnp.all(jnp.isfinite(x))):
+                raise ValueError(f"{name}: must be finite")
+    state0 = _check_on_manifold(scene, state0, manifold_tol)
+
+    solver = RK4() if solver is None else solver
+    controller = diffrax.ConstantStepSize() if stepsize_controller is None else stepsize_controller
+    solver = _with_tolerances(solver, controller, state0.q.dtype)
+    fixed = isinstance(controller, diffrax.ConstantStepSize)
+    span = t1 - t0
+    if fixed:
+        steps = math.ceil(span / np.nextafter(dt, np.inf))  # as diffrax counts them
+        if max_steps is None:
+            max_steps = steps
+        n_save = 1 + math.ceil(min(steps, max_steps) / save_every)
+    else:
+        if max_steps is None:
+            max_steps = 100_000
+        n_save = 1 + math.ceil(span / (dt * save_every) - 1e-9)
+    if adjoint is None:
+        adjoint = diffrax.RecursiveCheckpointAdjoint()
+    meter = diffrax.TqdmProgressMeter() if progress else diffrax.NoProgressMeter()
+    traj = _rollout(
+        scene, state0, t0, t1, dt, solver, controller, int(save_every), n_save,
+        int(max_steps), adjoint, meter, diffrax_options,
+    )
+    if not throw:
+        return traj
+    status = traj.status
+    if _checks.concrete(status.code):
+        if status.code.ndim == 0 and int(status.code) != OK:
+            raise SimulationError(_message(status, dt))
+        return traj
+    return eqx.error_if(
+        traj,
+        status.code != OK,
+        "particlejax.simulate: the rollout failed (the state became non-finite or "
+        "the solver stopped early); a smaller dt or an implicit solver such as "
+        "diffrax.Kvaerno5() may help. Call with throw=False to get the time, the "
+        "reason and the trajectory up to the failure.",
+    )

@@ -1,0 +1,241 @@
+"""The multiplier system of Witkin and Baraff.
+
+With W = diag(1/m), J = dC/dq and Q the applied force, the constraint force
+Qc = J^T lam keeps C(q) = 0 when
+
+    (J W J^T) lam = -Jdot v - J W Q - ks C - kd Cdot.
+
+`Jacobian` holds the linearised rows of every constraint block and gives the
+products J u, J^T lam, the dense J and the diagonal of J W J^T, each costing
+O(nnz). `Dense` and `CG` solve the system behind one interface.
+
+Redundant constraints make J W J^T singular (a rigid triangle with an extra rod, a
+rod between two immovable particles). Both solvers therefore solve the Jacobi-
+scaled, Tikhonov-regularised system (A + eps D) lam = b, D = diag(A) (ones where a
+row touches only immovable particles), eps a small multiple of the dtype's epsilon:
+positive definite always, and equal to A lam = b to working precision whenever A is
+not singular. Where A is singular, lam's component in the null space of A is left
+small and J^T of it vanishes, so the accelerations are those of the least-squares
+answer.
+"""
+
+from __future__ import annotations
+
+import abc
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import lineax as lx
+import numpy as np
+from jaxtyping import Array, Float, Int
+
+from . import _checks
+from .constraints import Rows
+
+
+class Jacobian(eqx.Module):
+    """J = dC/dq of all constraint blocks, as rows of local entries.
+
+    rows: one `Rows` per block.  n: number of particles (static).
+    """
+
+    rows: tuple[Rows, ...]
+    n: int = eqx.field(static=True)
+
+    @property
+    def sizes(self) -> list[int]:
+        return [r.C.shape[0] for r in self.rows]
+
+    @property
+    def m(self) -> int:
+        return sum(self.sizes)
+
+    def _cat(self, name):
+        return jnp.concatenate([getattr(r, name) for r in self.rows])
+
+    @property
+    def C(self):
+        """C(q), shape (m,)."""
+        return self._cat("C")
+
+    @property
+    def Cdot(self):
+        """J v, shape (m,)."""
+        return self._cat("Cdot")
+
+    @property
+    def jdotv(self):
+        """Jdot v, shape (m,)."""
+        return self._cat("jdotv")
+
+    def mv(self, u: Float[Array, "n d"]) -> Float[Array, " m"]:
+        """J u for u of shape (n, d)."""
+        return jnp.concatenate(
+            [jnp.sum(r.G * u[r.index], axis=(1, 2)) for r in self.rows]
+        )
+
+    def rmv(self, lam: Float[Array, " m"]) -> Float[Array, "n d"]:
+        """J^T lam, shape (n, d): a scatter-add of each row's entries."""
+        d = self.rows[0].G.shape[-1]
+        out = jnp.zeros((self.n, d), lam.dtype)
+        for r, part in zip(self.rows, jnp.split(lam, np.cumsum(self.sizes)[:-1])):
+            out = out.at[r.index].add(r.G * part[:, None, None])
+        return out
+
+    def dense(self) -> Float[Array, "m n d"]:
+        """The full Jacobian, shape (m, n, d), for small systems."""
+        blocks = []
+        for r in self.rows:
+            m = r.C.shape[0]
+            full = jnp.zeros((m, self.n, r.G.shape[-1]), r.G.dtype)
+            blocks.append(full.at[jnp.arange(m)[:, None], r.index].add(r.G))
+        return jnp.concatenate(blocks)
+
+    def diagonal(self, w: Float[Array, " n"]) -> Float[Array, " m"]:
+        """diag(J W J^T), shape (m,), from the local entries alone.
+
+        Exact when an element touches each particle once, as every library block
+        does (the general path's index lists every particle once too).
+        """
+        return jnp.concatenate(
+            [jnp.sum(w[r.index][..., None] * r.G**2, axis=(1, 2)) for r in self.rows]
+        )
+
+
+def linearize(constraints, q, v) -> Jacobian:
+    """Linearise every constraint block at (q, v)."""
+    return Jacobian(tuple(c.linearize(q, v) for c in constraints), q.shape[0])
+
+
+def _regularisation(dtype):
+    return 100 * jnp.finfo(dtype).eps
+
+
+def _scale(jac: Jacobian, w):
+    """diag(A), with rows that touch only immovable particles set to 1."""
+    D = jac.diagonal(w)
+    return jnp.where(D > 0, D, 1.0)
+
+
+class Info(eqx.Module):
+    """What a multiplier solve reports: iterations (0 for a direct solve), shape ()."""
+
+    iterations: Int[Array, ""]
+
+
+class MultiplierSolver(eqx.Module):
+    """Solves (J W J^T) lam = b. Subclasses implement `solve`."""
+
+    @abc.abstractmethod
+    def solve(
+        self, jac: Jacobian, w: Float[Array, " n"], b: Float[Array, " m"], lam0=None
+    ) -> tuple[Float[Array, " m"], Info]:
+        """lam, shape (m,), and an `Info`. w: inverse masses, shape (n,)."""
+
+
+class Dense(MultiplierSolver):
+    """Assemble A = J W J^T, shape (m, m), and solve by Cholesky (lineax).
+
+    Best for small m; its cost grows as m^3.
+    """
+
+    def solve(self, jac, w, b, lam0=None):
+        J = jac.dense().reshape(jac.m, -1)
+        A = (J * jnp.repeat(w, J.shape[1] // w.shape[0])) @ J.T
+        s = 1 / jnp.sqrt(_scale(jac, w))
+        # Jacobi scaling makes the diagonal one, so eps is relative to every row
+        # however its masses compare with the others'.
+        A = s[:, None] * A * s[None, :] + _regularisation(A.dtype) * jnp.eye(jac.m)
+        op = lx.MatrixLinearOperator(A, lx.positive_semidefinite_tag)
+        y = lx.linear_solve(op, s * b, lx.Cholesky()).value
+        return s * y, Info(jnp.array(0))
+
+
+class CG(MultiplierSolver):
+    """Matrix-free conjugate gradients (lineax): A x = J (W (J^T x)) by jvp/vjp-
+    shaped products, Jacobi preconditioner from the local Jacobians, O(nnz) per
+    iteration. Reverse mode goes through lineax's implicit differentiation, not
+    through the iterations.
+
+    rtol, atol: stopping tolerances; None means eps**0.75 of the dtype
+    (about 2e-12 in float64, 6e-6 in float32).
+    max_steps: iteration cap; None means 10 m. Reaching it raises an error.
+    """
+
+    rtol: float | None = eqx.field(static=True, default=None)
+    atol: float | None = eqx.field(static=True, default=None)
+    max_steps: int | None = eqx.field(static=True, default=None)
+
+    def __check_init__(self):
+        for name in ("rtol", "atol"):
+            value = getattr(self, name)
+            if value is not None and not (np.isfinite(value) and value >= 0):
+                raise ValueError(f"CG.{name}: must be a finite number >= 0, got {value}")
+        if self.max_steps is not None and not (
+            isinstance(self.max_steps, int) and self.max_steps > 0
+        ):
+            raise ValueError(f"CG.max_steps: must be an int > 0, got {self.max_steps}")
+
+    def solve(self, jac, w, b, lam0=None):
+        D = _scale(jac, w)
+        eps = _regularisation(b.dtype)
+
+        def matvec(x):
+            return jac.mv(w[:, None] * jac.rmv(x)) + eps * D * x
+
+        op = lx.FunctionLinearOperator(
+            matvec, jax.ShapeDtypeStruct(b.shape, b.dtype), lx.positive_semidefinite_tag
+        )
+        tol = float(jnp.finfo(b.dtype).eps) ** 0.75
+        solver = lx.CG(
+            rtol=tol if self.rtol is None else self.rtol,
+            atol=tol if self.atol is None else self.atol,
+            max_steps=self.max_steps,
+        )
+        options = {
+            "preconditioner": lx.TaggedLinearOperator(
+                lx.DiagonalLinearOperator(1 / D), lx.positive_semidefinite_tag
+            )
+        }
+        if lam0 is not None:
+            options["y0"] = lam0
+        sol = lx.linear_solve(op, b, solver, options=options)
+        return sol.value, Info(sol.stats["num_steps"])
+
+
+class Baumgarte(eqx.Module):
+    """Baumgarte feedback: the terms -ks C - kd Cdot of the multiplier system pull
+    numerical drift back to C = 0.
+
+    ks: stiffness (1/time^2) >= 0, shape (). kd: damping (1/time) >= 0, shape ().
+    Defaults are critically damped (kd = 2 sqrt(ks)) with a time constant of 0.1 s,
+    slow beside any explicit step that resolves the motion (dt = 1e-3 gives
+    ks dt^2 = 1e-4), so the feedback never limits the step size.
+    """
+
+    ks: Float[Array, ""]
+    kd: Float[Array, ""]
+
+    def __init__(self, ks=100.0, kd=20.0):
+        self.ks = _checks.as_float("Baumgarte.ks", ks, ndim=0)
+        self.kd = _checks.as_float("Baumgarte.kd", kd, ndim=0)
+        _checks.check_nonnegative("Baumgarte.ks", self.ks)
+        _checks.check_nonnegative("Baumgarte.kd", self.kd)
+
+
+def rhs(jac: Jacobian, w, Q, feedback: Baumgarte) -> Float[Array, " m"]:
+    """b = -Jdot v - J W Q - ks C - kd Cdot, shape (m,)."""
+    return (
+        -jac.jdotv
+        - jac.mv(w[:, None] * Q)
+        - feedback.ks * jac.C
+        - feedback.kd * jac.Cdot
+    )
+
+
+def multipliers(scene_constraints, solver, feedback, w, q, v, Q, lam0=None):
+    """lam, shape (m,), the Jacobian and the solve's Info for one state."""
+    jac = linearize(scene_constraints, q, v)
+    lam, info = solver.solve(jac, w, rhs(jac, w, Q, feedback), lam0)
+    return lam, jac, info

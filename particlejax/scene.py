@@ -1,0 +1,100 @@
+"""A scene: masses, the forces on them, the constraints that hold them, and how
+the multiplier system is solved."""
+
+from __future__ import annotations
+
+import equinox as eqx
+from jaxtyping import Array, Float
+
+from . import _checks
+from ._util import inverse_mass
+from .constraints import Constraint
+from .forces import Force
+from .multipliers import Baumgarte, Dense, MultiplierSolver
+from .state import State
+
+
+def _blocks(name, items, kind):
+    if isinstance(items, (Force, Constraint)):
+        items = (items,)
+    try:
+        items = tuple(items)
+    except TypeError:
+        raise TypeError(f"{name}: expected a sequence of {kind.__name__}s") from None
+    for k, item in enumerate(items):
+        if not isinstance(item, kind):
+            raise TypeError(
+                f"{name}[{k}]: expected a pj.{kind.__name__}, got {type(item).__name__}"
+            )
+    return items
+
+
+class Scene(eqx.Module):
+    """n point masses, their forces and constraints.
+
+    mass: masses, shape (n,); `inf` makes a particle immovable.
+    forces: a sequence of `Force` blocks; their sum is Q.
+    constraints: a sequence of `Constraint` blocks; stacked, they are C(q) = 0.
+    feedback: Baumgarte gains that pull drift back to C = 0.
+    solver: how the multiplier system is solved, `pj.Dense()` or `pj.CG()`.
+
+    The dimension d is the state's own (2 or 3); `check(d)` validates the blocks
+    against it and runs whenever a state first meets the scene.
+    """
+
+    mass: Float[Array, " n"]
+    forces: tuple[Force, ...]
+    constraints: tuple[Constraint, ...]
+    feedback: Baumgarte
+    solver: MultiplierSolver
+
+    def __init__(
+        self,
+        mass,
+        forces=(),
+        constraints=(),
+        feedback: Baumgarte | None = None,
+        solver: MultiplierSolver | None = None,
+    ):
+        self.mass = _checks.as_float("mass", mass, ndim=1, finite=False)
+        _checks.check_positive("mass", self.mass, allow_inf=True)
+        self.forces = _blocks("forces", forces, Force)
+        self.constraints = _blocks("constraints", constraints, Constraint)
+        self.feedback = Baumgarte() if feedback is None else feedback
+        self.solver = Dense() if solver is None else solver
+        if not isinstance(self.feedback, Baumgarte):
+            raise TypeError(f"feedback: expected pj.Baumgarte, got {self.feedback!r}")
+        if not isinstance(self.solver, MultiplierSolver):
+            raise TypeError(
+                f"solver: expected pj.Dense() or pj.CG(), got {self.solver!r} "
+                "(the ODE solver is an argument of pj.simulate)"
+            )
+        for block in self.forces + self.constraints:
+            block.check(self.n)  # indices now; the dimension when a state arrives
+
+    @property
+    def n(self) -> int:
+        """The number of particles."""
+        return self.mass.shape[0]
+
+    @property
+    def inverse_mass(self) -> Float[Array, " n"]:
+        """w = 1/m, shape (n,); 0 for immovable particles."""
+        return inverse_mass(self.mass)
+
+    def check(self, d: int) -> None:
+        """Validate every block against n particles in d dimensions (ValueError)."""
+        for block in self.forces + self.constraints:
+            block.check(self.n, d)
+
+    def check_state(self, state: State) -> None:
+        """Shapes of `state` must fit the scene: q, v of shape (n, d), d = 2 or 3."""
+        if not isinstance(state, State):
+            raise TypeError(f"state: expected a pj.State, got {type(state).__name__}")
+        if state.q.ndim != 2 or state.q.shape[0] != self.n:
+            raise ValueError(
+                f"state: q has shape {tuple(state.q.shape)}, the scene has {self.n} "
+                "particles, so q must be (n, d) = "
+                f"({self.n}, {state.q.shape[-1]})"
+            )
+        self.check(state.d)

@@ -1,0 +1,130 @@
+"""The state of a particle system, and a trajectory of states."""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float, Int
+
+from ._checks import as_float
+
+
+class State(eqx.Module):
+    """Positions and velocities of `n` particles in `d` = 2 or 3 dimensions.
+
+    q: positions, shape (n, d).
+    v: velocities, shape (n, d); zeros when omitted.
+
+    A leading batch axis, (b, n, d), is allowed for `pj.ensemble`.
+    """
+
+    q: Float[Array, "*b n d"]
+    v: Float[Array, "*b n d"]
+
+    def __init__(self, q, v=None):
+        # Finiteness is `simulate`'s to check: a State also carries a blown-up
+        # result back to the caller.
+        q = as_float("q", q, ndim=(2, 3), finite=False)
+        v = jnp.zeros_like(q) if v is None else as_float("v", v, ndim=(2, 3), finite=False)
+        if q.shape != v.shape:
+            raise ValueError(
+                f"v: shape {tuple(v.shape)} must equal the shape of q {tuple(q.shape)}"
+            )
+        if q.shape[-1] not in (2, 3):
+            raise ValueError(
+                f"q: the last axis is the dimension and must be 2 or 3, "
+                f"got shape {tuple(q.shape)}"
+            )
+        dtype = jnp.result_type(q, v)
+        self.q = q.astype(dtype)
+        self.v = v.astype(dtype)
+
+    @property
+    def n(self) -> int:
+        return self.q.shape[-2]
+
+    @property
+    def d(self) -> int:
+        return self.q.shape[-1]
+
+
+# Why a rollout stopped: the codes of `Status.code`.
+OK = 0
+NONFINITE = 1
+MAX_STEPS = 2
+SOLVER_FAILED = 3
+REASONS = {
+    OK: "completed",
+    NONFINITE: "the state became non-finite (the integration blew up)",
+    MAX_STEPS: "the solver reached max_steps before t1",
+    SOLVER_FAILED: "the ODE solver failed (step size collapsed or a nonlinear solve "
+    "did not converge)",
+}
+
+
+class Status(eqx.Module):
+    """How a rollout ended.
+
+    code: one of OK, NONFINITE, MAX_STEPS, SOLVER_FAILED (see `REASONS`), shape ().
+    t: the time the solver reached, shape ().
+    steps: the number of solver steps taken, shape ().
+    """
+
+    code: Int[Array, ""]
+    t: Float[Array, ""]
+    steps: Int[Array, ""]
+
+    @property
+    def ok(self):
+        return self.code == OK
+
+    @property
+    def reason(self) -> str:
+        """A sentence for a concrete (unbatched) status."""
+        return REASONS[int(self.code)]
+
+
+class Trajectory(eqx.Module):
+    """States saved along a rollout.
+
+    t: times, shape (T,).
+    q: positions, shape (T, n, d).
+    v: velocities, shape (T, n, d).
+    status: how the rollout ended; None for trajectories built by hand.
+
+    Rows after a failure hold `inf` (time included); `valid` marks the finite rows
+    and `completed()` drops the rest. A batch of trajectories has a leading axis on
+    every field.
+    """
+
+    t: Float[Array, "*b T"]
+    q: Float[Array, "*b T n d"]
+    v: Float[Array, "*b T n d"]
+    status: Status | None = None
+
+    @property
+    def valid(self):
+        """Rows whose time and state are finite, shape (T,)."""
+        finite = jnp.isfinite(self.q).all(axis=(-1, -2)) & jnp.isfinite(self.v).all(
+            axis=(-1, -2)
+        )
+        return finite & jnp.isfinite(self.t)
+
+    def completed(self) -> Trajectory:
+        """The rows computed before any failure (outside jit: the length varies)."""
+        keep = np.asarray(self.valid)
+        if keep.ndim != 1:
+            raise ValueError("completed() works on one trajectory, not a batch")
+        # Keep the prefix up to the first bad row, not every finite row after it.
+        stop = int(np.argmin(keep)) if not keep.all() else keep.size
+        return Trajectory(
+            self.t[:stop], self.q[:stop], self.v[:stop], status=self.status
+        )
+
+    def state(self, k: int = -1) -> State:
+        """The saved state at row `k`."""
+        return State(self.q[..., k, :, :], self.v[..., k, :, :])
+
+    def __len__(self) -> int:
+        return self.t.shape[-1]
