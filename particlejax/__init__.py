@@ -4,9 +4,24 @@ Point masses moved by forces and held by constraints enforced with Lagrange
 multipliers (Witkin and Baraff, "Physically Based Modeling"), integrated by diffrax.
 """
 
-from .constraints import Constraint, Implicit, LocalConstraint, OnCircle, OnSurface, Pin, Rod
+from . import scenes
+from .constraints import (
+    Constraint,
+    Implicit,
+    LocalConstraint,
+    OnCircle,
+    OnSurface,
+    Pin,
+    Rod,
+)
 from .diagnostics import energy, kinetic_energy, potential_energy, project, violation
-from .dynamics import acceleration, applied_force, constraint_force, solve_info, vector_field
+from .dynamics import (
+    acceleration,
+    applied_force,
+    constraint_force,
+    solve_info,
+    vector_field,
+)
 from .forces import Drag, Force, Gravity, NBodyGravity, Potential, Springs
 from .integrate import RK4, SimulationError, simulate
 from .multipliers import CG, Baumgarte, Dense, MultiplierSolver
@@ -46,6 +61,7 @@ __all__ = [
     "kinetic_energy",
     "potential_energy",
     "project",
+    "scenes",
     "simulate",
     "solve_info",
     "vector_field",

@@ -16,6 +16,12 @@ def concrete(x) -> bool:
     return not isinstance(x, jax.core.Tracer)
 
 
+def values(x) -> np.ndarray | None:
+    """The values of `x` as NumPy (so checking them stages nothing into a trace),
+    or None under a trace."""
+    return np.asarray(x) if concrete(x) else None
+
+
 def _kind(name: str, x) -> np.dtype:
     try:
         dtype = jnp.asarray(x).dtype if not hasattr(x, "dtype") else np.dtype(x.dtype)
@@ -34,8 +40,9 @@ def as_float(name: str, x, *, ndim: int | tuple[int, ...] | None = None, finite=
     float_dtype = dtype if dtype.kind == "f" else jnp.result_type(float)
     arr = jnp.asarray(x, dtype=float_dtype)
     _check_ndim(name, arr, ndim)
-    if finite and concrete(arr) and arr.size and not bool(jnp.all(jnp.isfinite(arr))):
-        raise ValueError(f"{name}: must be finite, got {np.asarray(arr)}")
+    a = values(arr)
+    if finite and a is not None and not np.all(np.isfinite(a)):
+        raise ValueError(f"{name}: must be finite, got {a}")
     return arr
 
 
@@ -51,34 +58,38 @@ def as_index(name: str, x, *, ndim: int | tuple[int, ...] = 1):
             raise TypeError(f"{name}: particle indices must be integers, got {dtype}")
     arr = jnp.asarray(x, dtype=jnp.int32)
     _check_ndim(name, arr, ndim)
-    if concrete(arr) and arr.size and int(jnp.min(arr)) < 0:
-        raise ValueError(f"{name}: particle indices must be >= 0, got {np.asarray(arr)}")
+    a = values(arr)
+    if a is not None and a.size and a.min() < 0:
+        raise ValueError(f"{name}: particle indices must be >= 0, got {a}")
     return arr
 
 
 def check_range(name: str, index, n: int) -> None:
     """Indices must address one of the scene's `n` particles."""
-    if concrete(index) and index.size and int(jnp.max(index)) >= n:
+    a = values(index)
+    if a is not None and a.size and a.max() >= n:
         raise ValueError(
-            f"{name}: particle index {int(jnp.max(index))} out of range for a scene "
+            f"{name}: particle index {a.max()} out of range for a scene "
             f"of {n} particles (valid: 0..{n - 1})"
         )
 
 
 def check_positive(name: str, x, *, allow_inf: bool = False) -> None:
-    if not concrete(x) or not x.size:
+    a = values(x)
+    if a is None:
         return
-    if bool(jnp.any(jnp.isnan(x))):
-        raise ValueError(f"{name}: must not be NaN, got {np.asarray(x)}")
-    if not allow_inf and not bool(jnp.all(jnp.isfinite(x))):
-        raise ValueError(f"{name}: must be finite, got {np.asarray(x)}")
-    if not bool(jnp.all(x > 0)):
-        raise ValueError(f"{name}: must be > 0, got {np.asarray(x)}")
+    if np.any(np.isnan(a)):
+        raise ValueError(f"{name}: must not be NaN, got {a}")
+    if not allow_inf and not np.all(np.isfinite(a)):
+        raise ValueError(f"{name}: must be finite, got {a}")
+    if not np.all(a > 0):
+        raise ValueError(f"{name}: must be > 0, got {a}")
 
 
 def check_nonnegative(name: str, x) -> None:
-    if concrete(x) and x.size and not bool(jnp.all(x >= 0)):
-        raise ValueError(f"{name}: must be >= 0, got {np.asarray(x)}")
+    a = values(x)
+    if a is not None and not np.all(a >= 0):
+        raise ValueError(f"{name}: must be >= 0, got {a}")
 
 
 def broadcast(name: str, x, shape: tuple[int, ...], what: str):

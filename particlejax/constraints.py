@@ -21,6 +21,7 @@ from collections.abc import Callable
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Float, Int
 
 from . import _checks
@@ -175,7 +176,8 @@ class Pin(LocalConstraint):
                 f"Pin.at: points of dimension {self.at.shape[-1]} in a scene of "
                 f"dimension d = {d}"
             )
-        if _checks.concrete(self.i) and jnp.unique(self.i).shape != self.i.shape:
+        i = _checks.values(self.i)
+        if i is not None and np.unique(i).size != i.size:
             raise ValueError(
                 "Pin.i: a particle is pinned twice; two pins of one particle "
                 "conflict (or repeat each other): pin it once"
@@ -218,8 +220,9 @@ class Rod(LocalConstraint):
     def check(self, n, d=None):
         _checks.check_range("Rod.i", self.i, n)
         _checks.check_range("Rod.j", self.j, n)
-        if _checks.concrete(self.i) and bool(jnp.any(self.i == self.j)):
-            k = int(jnp.argmax(self.i == self.j))
+        same = _checks.values(self.i == self.j)
+        if same is not None and same.any():
+            k = int(np.argmax(same))
             raise ValueError(f"Rod: rod {k} joins particle {int(self.i[k])} to itself")
 
 

@@ -97,6 +97,3 @@ def project(scene: Scene, state: State, *, iterations: int = 20) -> State:
     q = jax.lax.fori_loop(0, iterations, newton, state.q)
     v = state.v - correction(q, state.v, lambda jac: jac.Cdot)
     return State(q, v)
-
-
-

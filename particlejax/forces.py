@@ -13,6 +13,7 @@ from collections.abc import Callable
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Float, Int
 
 from . import _checks
@@ -136,9 +137,12 @@ class Springs(Force):
     def check(self, n, d=None):
         _checks.check_range("Springs.i", self.i, n)
         _checks.check_range("Springs.j", self.j, n)
-        if _checks.concrete(self.i) and bool(jnp.any(self.i == self.j)):
-            k = int(jnp.argmax(self.i == self.j))
-            raise ValueError(f"Springs: spring {k} joins particle {int(self.i[k])} to itself")
+        same = _checks.values(self.i == self.j)
+        if same is not None and same.any():
+            k = int(np.argmax(same))
+            raise ValueError(
+                f"Springs: spring {k} joins particle {int(self.i[k])} to itself"
+            )
 
 
 class NBodyGravity(Force):

@@ -21,7 +21,7 @@ import numpy as np
 import optimistix as optx
 
 from . import _checks
-from .dynamics import vector_field
+from .dynamics import applied_force, vector_field
 from .multipliers import linearize
 from .scene import Scene
 from .state import MAX_STEPS, NONFINITE, OK, SOLVER_FAILED, State, Status, Trajectory
@@ -80,12 +80,16 @@ def _check_on_manifold(scene: Scene, state: State, tol):
     """Refuse a state off C = 0 or J v = 0, pointing to pj.project."""
     if not scene.constraints:
         return state
-    jac = linearize(scene.constraints, state.q, state.v)
-    if jac.m == 0:
-        return state
-    c, cdot = jnp.max(jnp.abs(jac.C)), jnp.max(jnp.abs(jac.Cdot))
-    tol_c, tol_cdot = _manifold_tolerance(state.q, state.v) if tol is None else (tol, tol)
-    bad = (c > tol_c) | (cdot > tol_cdot)
+    # Evaluated now when the state is concrete, even inside a caller's jax.jit.
+    with jax.ensure_compile_time_eval():
+        jac = linearize(scene.constraints, state.q, state.v)
+        if jac.m == 0:
+            return state
+        c, cdot = jnp.max(jnp.abs(jac.C)), jnp.max(jnp.abs(jac.Cdot))
+        tol_c, tol_cdot = (
+            _manifold_tolerance(state.q, state.v) if tol is None else (tol, tol)
+        )
+        bad = (c > tol_c) | (cdot > tol_cdot)
     hint = (
         "the initial state is off the constraint manifold (|C| or |J v| above "
         "tolerance); call pj.project(scene, state) first, or pass a larger manifold_tol"
@@ -101,9 +105,29 @@ def _check_on_manifold(scene: Scene, state: State, tol):
     return eqx.error_if(state, bad, f"particlejax.simulate: {hint}")
 
 
+def _check_separable(scene: Scene, state: State) -> None:
+    """SemiImplicitEuler's velocity update sees positions only: refuse what needs v."""
+    if scene.constraints:
+        raise ValueError(
+            "solver: diffrax.SemiImplicitEuler() cannot enforce constraints (the "
+            "multiplier system needs velocities); use pj.RK4() or another solver"
+        )
+    a = lambda v: applied_force(scene, 0.0, State(state.q, v))
+    with jax.ensure_compile_time_eval():
+        _, dadv = jax.jvp(a, (state.v,), (jnp.ones_like(state.v),))
+    if _checks.concrete(dadv) and np.any(np.asarray(dadv) != 0):
+        raise ValueError(
+            "solver: diffrax.SemiImplicitEuler() needs forces independent of "
+            "velocity, but this scene has velocity-dependent forces (drag or spring "
+            "damping); use pj.RK4() or another solver"
+        )
+
+
 def _nonfinite(t, y, args, **kwargs):
     leaves = jax.tree_util.tree_leaves(y)
-    return jnp.logical_not(jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in leaves])))
+    return jnp.logical_not(
+        jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in leaves]))
+    )
 
 
 def _with_tolerances(solver, controller, dtype):
@@ -125,14 +149,38 @@ def _with_tolerances(solver, controller, dtype):
 
 
 @eqx.filter_jit
-def _rollout(scene, state0, t0, t1, dt, solver, controller, save_every, n_save,
-             max_steps, adjoint, progress_meter, diffrax_options):
-    term = diffrax.ODETerm(vector_field(scene))
+def _rollout(
+    scene,
+    state0,
+    t0,
+    t1,
+    dt,
+    solver,
+    controller,
+    save_every,
+    n_save,
+    max_steps,
+    adjoint,
+    progress_meter,
+    diffrax_options,
+):
+    if isinstance(solver, diffrax.SemiImplicitEuler):
+        # Symplectic Euler splits the state: q moves with v, then v with a(q).
+        f = vector_field(scene)
+        term = (
+            diffrax.ODETerm(lambda t, v, args: v),
+            diffrax.ODETerm(lambda t, q, args: f(t, State(q, jnp.zeros_like(q))).v),
+        )
+        y0 = (state0.q, state0.v)
+    else:
+        term = diffrax.ODETerm(vector_field(scene))
+        y0 = state0
     if isinstance(controller, diffrax.ConstantStepSize):
         # Save every k-th step itself: exact values, no interpolation.
         rows = diffrax.SubSaveAt(t0=True, steps=save_every, t1=True)
     else:
-        rows = diffrax.SubSaveAt(ts=jnp.minimum(t0 + dt * save_every * jnp.arange(n_save), t1))
+        grid = np.minimum(t0 + dt * save_every * np.arange(n_save), t1)
+        rows = diffrax.SubSaveAt(ts=jnp.asarray(grid, dtype=jnp.result_type(float)))
     saveat = diffrax.SaveAt(subs=(rows, diffrax.SubSaveAt(t1=True)))
     sol = diffrax.diffeqsolve(
         term,
@@ -140,7 +188,7 @@ def _rollout(scene, state0, t0, t1, dt, solver, controller, save_every, n_save,
         t0,
         t1,
         dt,
-        state0,
+        y0,
         saveat=saveat,
         stepsize_controller=controller,
         adjoint=adjoint,
@@ -150,7 +198,8 @@ def _rollout(scene, state0, t0, t1, dt, solver, controller, save_every, n_save,
         progress_meter=progress_meter,
         **diffrax_options,
     )
-    (ts, ts_end), (ys, y_end) = sol.ts, sol.ys
+    (ts, ts_end), (ys, _) = sol.ts, sol.ys
+    q, v = ys if isinstance(ys, tuple) else (ys.q, ys.v)
     result = sol.result
     code = jnp.where(
         result == diffrax.RESULTS.successful,
@@ -158,11 +207,13 @@ def _rollout(scene, state0, t0, t1, dt, solver, controller, save_every, n_save,
         jnp.where(
             result == diffrax.RESULTS.event_occurred,
             NONFINITE,
-            jnp.where(result == diffrax.RESULTS.max_steps_reached, MAX_STEPS, SOLVER_FAILED),
+            jnp.where(
+                result == diffrax.RESULTS.max_steps_reached, MAX_STEPS, SOLVER_FAILED
+            ),
         ),
     )
     status = Status(code=code, t=ts_end[0], steps=sol.stats["num_steps"])
-    return Trajectory(ts[:n_save], ys.q[:n_save], ys.v[:n_save], status)
+    return Trajectory(ts[:n_save], q[:n_save], v[:n_save], status)
 
 
 def _message(status: Status, dt: float) -> str:
@@ -236,14 +287,20 @@ def simulate(
         raise ValueError(f"t1: must be > t0 = {t0}, got {t1}")
     if not isinstance(save_every, (int, np.integer)) or save_every < 1:
         raise ValueError(f"save_every: must be an int >= 1, got {save_every!r}")
-    if _checks.concrete(state0.q):
-        for name, x in (("state0.q", state0.q), ("state0.v", state0.v)):
-            if not bool(jnp.all(jnp.isfinite(x))):
-                raise ValueError(f"{name}: must be finite")
+    for name, x in (("state0.q", state0.q), ("state0.v", state0.v)):
+        a = _checks.values(x)
+        if a is not None and not np.all(np.isfinite(a)):
+            raise ValueError(f"{name}: must be finite, got {a}")
     state0 = _check_on_manifold(scene, state0, manifold_tol)
 
     solver = RK4() if solver is None else solver
-    controller = diffrax.ConstantStepSize() if stepsize_controller is None else stepsize_controller
+    if isinstance(solver, diffrax.SemiImplicitEuler):
+        _check_separable(scene, state0)
+    controller = (
+        diffrax.ConstantStepSize()
+        if stepsize_controller is None
+        else stepsize_controller
+    )
     solver = _with_tolerances(solver, controller, state0.q.dtype)
     fixed = isinstance(controller, diffrax.ConstantStepSize)
     span = t1 - t0
@@ -260,8 +317,19 @@ def simulate(
         adjoint = diffrax.RecursiveCheckpointAdjoint()
     meter = diffrax.TqdmProgressMeter() if progress else diffrax.NoProgressMeter()
     traj = _rollout(
-        scene, state0, t0, t1, dt, solver, controller, int(save_every), n_save,
-        int(max_steps), adjoint, meter, diffrax_options,
+        scene,
+        state0,
+        t0,
+        t1,
+        dt,
+        solver,
+        controller,
+        int(save_every),
+        n_save,
+        int(max_steps),
+        adjoint,
+        meter,
+        diffrax_options,
     )
     if not throw:
         return traj

@@ -171,7 +171,9 @@ class CG(MultiplierSolver):
         for name in ("rtol", "atol"):
             value = getattr(self, name)
             if value is not None and not (np.isfinite(value) and value >= 0):
-                raise ValueError(f"CG.{name}: must be a finite number >= 0, got {value}")
+                raise ValueError(
+                    f"CG.{name}: must be a finite number >= 0, got {value}"
+                )
         if self.max_steps is not None and not (
             isinstance(self.max_steps, int) and self.max_steps > 0
         ):

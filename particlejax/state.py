@@ -26,7 +26,11 @@ class State(eqx.Module):
         # Finiteness is `simulate`'s to check: a State also carries a blown-up
         # result back to the caller.
         q = as_float("q", q, ndim=(2, 3), finite=False)
-        v = jnp.zeros_like(q) if v is None else as_float("v", v, ndim=(2, 3), finite=False)
+        v = (
+            jnp.zeros_like(q)
+            if v is None
+            else as_float("v", v, ndim=(2, 3), finite=False)
+        )
         if q.shape != v.shape:
             raise ValueError(
                 f"v: shape {tuple(v.shape)} must equal the shape of q {tuple(q.shape)}"
