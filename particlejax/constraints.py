@@ -70,7 +70,7 @@ class Constraint(eqx.Module):
         return Rows(C, Cdot, jdotv, index, G)
 
     def size(self, n: int, d: int) -> int:
-        """The number of rows m for a scene of n particles in d dimensions (d = None: before the dimension is known, indices only)."""
+        """The number of rows m for a scene of n particles in d dimensions."""
         q = jax.ShapeDtypeStruct((n, d), jnp.result_type(float))
         return jax.eval_shape(self.residual, q).shape[0]
 

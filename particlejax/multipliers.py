@@ -79,7 +79,9 @@ class Jacobian(eqx.Module):
         """J^T lam, shape (n, d): a scatter-add of each row's entries."""
         d = self.rows[0].G.shape[-1]
         out = jnp.zeros((self.n, d), lam.dtype)
-        for r, part in zip(self.rows, jnp.split(lam, np.cumsum(self.sizes)[:-1])):
+        for r, part in zip(
+            self.rows, jnp.split(lam, np.cumsum(self.sizes)[:-1]), strict=True
+        ):
             out = out.at[r.index].add(r.G * part[:, None, None])
         return out
 
