@@ -24,6 +24,7 @@ from .dynamics import (
 )
 from .forces import Drag, Force, Gravity, NBodyGravity, Potential, Springs
 from .integrate import RK4, SimulationError, simulate
+from .io import load, save, simulate_to_file
 from .multipliers import CG, Baumgarte, Dense, MultiplierSolver
 from .scene import Scene
 from .state import State, Status, Trajectory
@@ -59,10 +60,13 @@ __all__ = [
     "constraint_force",
     "energy",
     "kinetic_energy",
+    "load",
     "potential_energy",
     "project",
+    "save",
     "scenes",
     "simulate",
+    "simulate_to_file",
     "solve_info",
     "vector_field",
     "violation",

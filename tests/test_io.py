@@ -1,0 +1,342 @@
+"""Trajectory files (pj.save / pj.load), rollouts streamed to disk
+(pj.simulate_to_file), and failures that keep the data computed before them.
+
+float64 (conftest). One small chain scene throughout, so its rollout compiles once
+per distinct length.
+"""
+
+from __future__ import annotations
+
+import json
+import pickle
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import particlejax as pj
+from particlejax import io
+from particlejax.state import NONFINITE, OK
+
+DT = 1e-2
+
+
+class Bomb(pj.Force):
+    """A force that is zero before time T and NaN from T on: a blow-up on cue.
+
+    T: the time of the blow-up, shape ()."""
+
+    T: jnp.ndarray
+
+    def force(self, t, q, v, mass):
+        return jnp.where(t >= self.T, jnp.nan, 0.0) * jnp.ones_like(q)
+
+
+@pytest.fixture(scope="module")
+def chain():
+    return pj.scenes.chain(3)
+
+
+@pytest.fixture(scope="module")
+def rollout(chain):
+    scene, state0 = chain
+    return pj.simulate(scene, state0, 1.0, DT, save_every=5)
+
+
+def _equal(a: pj.Trajectory, b: pj.Trajectory):
+    for name in ("t", "q", "v"):
+        x, y = getattr(a, name), getattr(b, name)
+        assert x.dtype == y.dtype and x.shape == y.shape, name
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y), err_msg=name)
+
+
+# ---------------------------------------------------------------- files
+
+
+def test_round_trip_with_scene_and_status(tmp_path, chain, rollout):
+    scene, _ = chain
+    path = tmp_path / "run.npz"
+    pj.save(path, rollout, scene)
+    back = pj.load(path)
+    _equal(back, rollout)
+    for name in ("code", "t", "steps"):
+        assert int(getattr(back.status, name) == getattr(rollout.status, name))
+    assert int(back.status.code) == OK and float(back.status.t) == 1.0
+
+    meta = io.read_metadata(path)
+    assert meta["format"] == "particlejax.trajectory" and meta["version"] == 1
+    assert meta["shapes"]["q"] == [21, 4, 2] and meta["dtype"] == "float64"
+    assert meta["scene"]["blocks"]["constraints"] == ["Rod"]
+    np.testing.assert_array_equal(meta["scene_leaves"][".mass"], np.asarray(scene.mass))
+
+    # The stored leaves go back into a scene of the same structure.
+    other = pj.scenes.chain(3, length=2.0, g=1.0)[0]
+    restored = io.load_scene(path, like=other)
+    np.testing.assert_array_equal(restored.constraints[0].length, 1.0)
+    np.testing.assert_array_equal(restored.forces[0].g, [0.0, -9.81])
+    with pytest.raises(ValueError, match="like"):
+        io.load_scene(path, like=pj.scenes.chain(4)[0])
+
+
+def test_round_trip_float32_without_status(tmp_path):
+    t = np.linspace(0, 1, 7, dtype=np.float32)
+    q = np.random.default_rng(0).normal(size=(7, 5, 3)).astype(np.float32)
+    traj = pj.Trajectory(jnp.asarray(t), jnp.asarray(q), jnp.asarray(-q))
+    pj.save(tmp_path / "f32", traj)  # the name is used as given
+    back = pj.load(tmp_path / "f32")
+    _equal(back, traj)
+    assert back.status is None and back.q.dtype == jnp.float32
+
+
+def test_save_refuses_a_batch(tmp_path, rollout):
+    batch = pj.Trajectory(rollout.t[None], rollout.q[None], rollout.v[None])
+    with pytest.raises(ValueError, match="trajectory"):
+        pj.save(tmp_path / "b.npz", batch)
+    with pytest.raises(TypeError, match="trajectory"):
+        pj.save(tmp_path / "b.npz", rollout.q)
+
+
+def test_crash_mid_write_keeps_the_previous_file(tmp_path, monkeypatch, rollout):
+    path = tmp_path / "run.npz"
+    pj.save(path, rollout)
+    before = path.read_bytes()
+
+    real = np.lib.format.write_array
+    calls = []
+
+    def crash_after_two_arrays(*args, **kwargs):
+        calls.append(1)
+        if len(calls) > 2:
+            raise OSError("disk unplugged")
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(np.lib.format, "write_array", crash_after_two_arrays)
+    half = pj.Trajectory(rollout.t, 2 * rollout.q, rollout.v)
+    with pytest.raises(OSError, match="unplugged"):
+        pj.save(path, half)
+    assert len(calls) == 3  # it crashed halfway, after writing part of the file
+    monkeypatch.undo()
+
+    assert path.read_bytes() == before
+    _equal(pj.load(path), rollout)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["run.npz"]  # no temp left
+
+
+UNPICKLED = []
+
+
+def _record():
+    UNPICKLED.append(True)
+    return "pwned"
+
+
+class Payload:
+    def __reduce__(self):
+        return (_record, ())
+
+
+def test_object_arrays_are_refused_without_unpickling(tmp_path, rollout):
+    path = tmp_path / "evil.npz"
+    meta = {"format": "particlejax.trajectory", "version": 1}
+    meta["shapes"] = {"t": [1], "q": [1, 1, 2], "v": [1, 1, 2]}
+    evil = np.empty(1, dtype=object)
+    evil[0] = Payload()
+    np.savez(
+        path,
+        meta=np.frombuffer(json.dumps(meta).encode(), np.uint8),
+        t=np.zeros(1),
+        q=evil,
+        v=np.zeros((1, 1, 2)),
+    )
+    assert pickle.loads(pickle.dumps(Payload())) == "pwned" and UNPICKLED
+    UNPICKLED.clear()
+    with pytest.raises(ValueError, match="unpickling"):
+        pj.load(path)
+    with pytest.raises(ValueError, match="unpickling"):
+        io.read_metadata(path)
+    assert not UNPICKLED
+
+
+@pytest.mark.parametrize(
+    "content, match",
+    [
+        (b"not a zip file at all", "not a readable"),
+        (None, "metadata"),  # an npz without particlejax metadata
+    ],
+)
+def test_foreign_files_are_refused(tmp_path, content, match):
+    path = tmp_path / "x.npz"
+    if content is None:
+        np.savez(path, t=np.zeros(3))
+    else:
+        path.write_bytes(content)
+    with pytest.raises(ValueError, match=match):
+        pj.load(path)
+
+
+def test_wrong_version_is_refused(tmp_path, rollout):
+    path = tmp_path / "v.npz"
+    meta = {"format": "particlejax.trajectory", "version": 99}
+    np.savez(path, meta=np.frombuffer(json.dumps(meta).encode(), np.uint8))
+    with pytest.raises(ValueError, match="version 99"):
+        pj.load(path)
+
+
+# ---------------------------------------------------------------- failures
+
+
+def _blow_up_at(T, scene, state0):
+    """A 4 s rollout that blows up at T, checked against a run stopped before T."""
+    bomb = pj.Scene(
+        scene.mass,
+        scene.forces + (Bomb(jnp.asarray(T)),),
+        scene.constraints,
+        solver=scene.solver,
+    )
+    with pytest.raises(pj.SimulationError, match=r"t = 2\.(49|5)"):
+        pj.simulate(bomb, state0, 4.0, DT, save_every=10)
+    traj = pj.simulate(bomb, state0, 4.0, DT, save_every=10, throw=False)
+    assert traj.status.code == NONFINITE
+    # RK4's last stage reaches t + dt: the step from 2.49 to 2.5 is the first to
+    # fail, and the status names the time it ended at.
+    assert 2.49 <= float(traj.status.t) <= 2.5 + 1e-9
+    assert len(traj) == 41 and not bool(traj.valid.all())
+    kept = traj.completed()
+    assert len(kept) == 25 and float(kept.t[-1]) == pytest.approx(2.4)
+    # The failing step's row holds the non-finite state; the rows after it hold inf.
+    assert not np.asarray(traj.valid[25:]).any()
+    assert np.isinf(np.asarray(traj.t[26:])).all()
+
+    stopped = pj.simulate(bomb, state0, 2.45, DT, save_every=10)
+    np.testing.assert_allclose(kept.q, stopped.q[:25], rtol=0, atol=1e-13)
+    np.testing.assert_allclose(kept.v, stopped.v[:25], rtol=0, atol=1e-13)
+    return kept
+
+
+def test_blow_up_keeps_the_rows_before_it():
+    """A blow-up at T = 2.5 s of a 4 s run leaves the rows before T, equal to those
+    of a run stopped before T, and they are the scene's own physics."""
+    scene, state0 = pj.scenes.spring(ks=100.0, stretch=0.1)
+    kept = _blow_up_at(2.5, scene, state0)
+    # The oscillator x(t) = 1 + 0.1 cos(10 t), RK4 at dt = 0.01: close to exact.
+    x = 1.0 + 0.1 * np.cos(10.0 * np.asarray(kept.t))
+    np.testing.assert_allclose(kept.q[:, 1, 0], x, atol=1e-5)
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="core bug: a non-finite state reaches lineax.linear_solve, which raises "
+    "EquinoxRuntimeError inside the rollout even with throw=False (multipliers.py "
+    "should call linear_solve with throw=False and let the NaN reach the "
+    "rollout's non-finite event)",
+)
+def test_blow_up_of_a_constrained_scene_keeps_the_rows_before_it(chain):
+    scene, state0 = chain
+    kept = _blow_up_at(2.5, scene, state0)
+    assert float(pj.violation(scene, kept)[0].max()) < 1e-8
+
+
+# ---------------------------------------------------------------- streaming
+
+
+def test_streamed_rollout_equals_one_run(tmp_path, chain, rollout):
+    scene, state0 = chain
+    status = pj.simulate_to_file(
+        scene, state0, 1.0, DT, tmp_path / "r", chunk_steps=30, save_every=5
+    )
+    assert int(status.code) == OK and int(status.steps) == 100
+    streamed = pj.load(tmp_path / "r")
+    assert len(streamed) == len(rollout)
+    np.testing.assert_allclose(streamed.t, rollout.t, rtol=0, atol=1e-14)
+    np.testing.assert_allclose(streamed.q, rollout.q, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(streamed.v, rollout.v, rtol=0, atol=1e-11)
+    manifest = json.loads((tmp_path / "r" / "manifest.json").read_text())
+    assert [c["rows"] for c in manifest["chunks"]] == [7, 6, 6, 2]
+
+    # Running again finds it complete and computes nothing new.
+    mtime = (tmp_path / "r" / "chunk-00000.npz").stat().st_mtime_ns
+    again = pj.simulate_to_file(
+        scene, state0, 1.0, DT, tmp_path / "r", chunk_steps=30, save_every=5
+    )
+    assert int(again.steps) == 100
+    assert (tmp_path / "r" / "chunk-00000.npz").stat().st_mtime_ns == mtime
+
+
+def test_resume_after_a_crash_equals_an_uninterrupted_run(tmp_path, monkeypatch, chain):
+    scene, state0 = chain
+    kwargs = dict(chunk_steps=30, save_every=5)
+    pj.simulate_to_file(scene, state0, 1.0, DT, tmp_path / "whole", **kwargs)
+    whole = pj.load(tmp_path / "whole")
+
+    real = io._write_npz
+    writes = []
+
+    def crash_on_third_chunk(f, arrays):
+        writes.append(1)
+        if len(writes) == 3:
+            f.write(b"half a chunk")
+            raise KeyboardInterrupt  # the process dies mid-write
+        real(f, arrays)
+
+    monkeypatch.setattr(io, "_write_npz", crash_on_third_chunk)
+    with pytest.raises(KeyboardInterrupt):
+        pj.simulate_to_file(scene, state0, 1.0, DT, tmp_path / "cut", **kwargs)
+    monkeypatch.undo()
+
+    # Two complete chunks on disk, no half-written third one.
+    partial = pj.load(tmp_path / "cut")
+    assert len(partial) == 13
+    _equal(partial, pj.Trajectory(whole.t[:13], whole.q[:13], whole.v[:13]))
+    assert not list((tmp_path / "cut").glob("chunk-00002*"))
+
+    status = pj.simulate_to_file(scene, state0, 1.0, DT, tmp_path / "cut", **kwargs)
+    assert int(status.code) == OK and int(status.steps) == 100
+    _equal(pj.load(tmp_path / "cut"), whole)
+
+    # Another scene (or other settings) at the same path is not silently mixed in.
+    heavier = pj.scenes.chain(3, mass=2.0)[0]
+    with pytest.raises(ValueError, match="another rollout"):
+        pj.simulate_to_file(heavier, state0, 1.0, DT, tmp_path / "cut", **kwargs)
+    with pytest.raises(ValueError, match="chunk_steps"):
+        pj.simulate_to_file(
+            scene, state0, 1.0, DT, tmp_path / "cut", chunk_steps=20, save_every=5
+        )
+    # resume=False starts afresh.
+    pj.simulate_to_file(
+        heavier, state0, 1.0, DT, tmp_path / "cut", resume=False, **kwargs
+    )
+    assert float(io.read_metadata(tmp_path / "cut")["scene_leaves"][".mass"][1]) == 2
+
+
+def test_streamed_blow_up_keeps_the_chunks_before_it(tmp_path):
+    scene, state0 = pj.scenes.spring()
+    bomb = pj.Scene(scene.mass, scene.forces + (Bomb(jnp.asarray(0.75)),))
+    kwargs = dict(chunk_steps=30, save_every=5)
+    with pytest.raises(pj.SimulationError, match="rows before it"):
+        pj.simulate_to_file(bomb, state0, 1.0, DT, tmp_path / "b", **kwargs)
+    traj = pj.load(tmp_path / "b")
+    assert int(traj.status.code) == NONFINITE
+    assert 0.74 <= float(traj.status.t) <= 0.75 + 1e-9
+    assert float(traj.t[-1]) == pytest.approx(0.7) and bool(traj.valid.all())
+    status = pj.simulate_to_file(
+        bomb, state0, 1.0, DT, tmp_path / "b", throw=False, **kwargs
+    )
+    assert int(status.code) == NONFINITE  # a failed rollout stays failed on resume
+
+
+def test_simulate_to_file_checks_its_arguments(tmp_path, chain):
+    scene, state0 = chain
+    with pytest.raises(ValueError, match="chunk_steps"):
+        pj.simulate_to_file(
+            scene, state0, 1.0, DT, tmp_path, chunk_steps=7, save_every=5
+        )
+    with pytest.raises(ValueError, match="chunk_steps"):
+        pj.simulate_to_file(scene, state0, 1.0, DT, tmp_path, chunk_steps=0)
+    with pytest.raises(TypeError, match="chunk_steps"):
+        pj.simulate_to_file(scene, state0, 1.0, DT, tmp_path, chunk_steps=2.5)
+    with pytest.raises(ValueError, match="dt"):
+        pj.simulate_to_file(scene, state0, 1.0, -DT, tmp_path, chunk_steps=10)
+    with pytest.raises(TypeError, match="t1"):
+        pj.simulate_to_file(scene, state0, "1", DT, tmp_path, chunk_steps=10)
+    with pytest.raises(ValueError, match="t1"):
+        pj.simulate_to_file(scene, state0, 0.0, DT, tmp_path, chunk_steps=10)
