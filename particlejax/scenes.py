@@ -1,13 +1,26 @@
 """A catalog of scenes. Each function returns (scene, state0), minimal: 2D where 2D
-suffices, with the physical parameters as arguments."""
+suffices, on the constraint manifold, with the physical parameters as arguments.
+
+    pendulum, double_pendulum, chain, spring, orbit      the classics
+    cloth, bead_on_wire, tinkertoy, jelly, nbody         bigger and stranger
+
+Index arrays are built with NumPy here, once; nothing loops over elements inside a
+traced function.
+"""
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
+import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
+from jaxtyping import Array, Float
 
-from .constraints import OnCircle, Pin, Rod
-from .forces import Gravity, NBodyGravity, Springs
+from .constraints import OnCircle, OnSurface, Pin, Rod
+from .diagnostics import project
+from .forces import Drag, Gravity, NBodyGravity, Potential, Springs
 from .multipliers import Dense, MultiplierSolver
 from .scene import Scene
 from .state import State
@@ -113,4 +126,371 @@ def orbit(
     q = np.stack([-m2 / M * rel_q, m1 / M * rel_q])
     v = np.stack([-m2 / M * rel_v, m1 / M * rel_v])
     scene = Scene(jnp.array(masses), [NBodyGravity(G)])
+    return scene, State(jnp.asarray(q), jnp.asarray(v))
+
+
+# ----------------------------------------------------------------------------------
+# Cloth, wires, tinkertoys, jelly and clusters.
+
+
+def _check_count(name: str, value, minimum: int) -> int:
+    if isinstance(value, bool) or int(value) != value or value < minimum:
+        raise ValueError(f"{name}: must be an int >= {minimum}, got {value!r}")
+    return int(value)
+
+
+def _check_positive(name: str, value) -> float:
+    value = float(value)
+    if not np.isfinite(value) or value <= 0:
+        raise ValueError(f"{name}: must be a finite number > 0, got {value!r}")
+    return value
+
+
+def grid_edges(rows: int, cols: int, *, diagonals: bool = False):
+    """Index pairs (i, j), each shape (e,), of a rows x cols grid whose particle
+    (r, c) has index r * cols + c: horizontal and vertical neighbours, plus both
+    diagonals of every cell when `diagonals`. Built with NumPy, no Python loop."""
+    index = np.arange(rows * cols).reshape(rows, cols)
+    pairs = [
+        (index[:, :-1], index[:, 1:]),  # along a row
+        (index[:-1, :], index[1:, :]),  # down a column
+    ]
+    if diagonals:
+        pairs += [(index[:-1, :-1], index[1:, 1:]), (index[:-1, 1:], index[1:, :-1])]
+    i = np.concatenate([a.ravel() for a, _ in pairs])
+    j = np.concatenate([b.ravel() for _, b in pairs])
+    return i, j
+
+
+def cloth(
+    rows: int = 8,
+    cols: int = 8,
+    *,
+    links: str = "rods",
+    width: float = 1.0,
+    bend: float = 0.5,
+    mass: float = 1.0,
+    g: float = 9.81,
+    ks: float = 2000.0,
+    kd: float = 0.2,
+    drag: float = 0.0,
+    solver: MultiplierSolver | None = None,
+):
+    """A square-meshed cloth in 3D, pinned at the two corners of its first row and
+    released at rest from nearly level, so it falls and swings down like a curtain.
+
+    rows, cols: particles along the depth (z) and the width (x); particle (r, c) is
+    index r * cols + c, so the pins are particles 0 and cols - 1.
+    links: "rods" (structural Rods: an inextensible cloth, one constraint per edge)
+    or "springs" (structural and shear Springs of stiffness ks, damping kd: only
+    the pins are constraints).
+    width: the length of a row (and the mesh spacing is width / (cols - 1)).
+    bend: the angle (radians) the rows turn through, the cloth curled like a
+    hammock: it gives the pinned first row slack. A taut row of rods between two
+    pins cannot sag at all (the rods' Jacobian rows turn parallel and the
+    multiplier system singular), so rods need bend > 0.
+    mass: the total mass, shared equally. drag: a viscous Drag coefficient (0: none).
+    solver: the multiplier solve, pj.Dense() by default (pj.CG() for big cloths).
+    Returns (scene, state0), q of shape (rows * cols, 3).
+    """
+    rows = _check_count("rows", rows, 2)
+    cols = _check_count("cols", cols, 2)
+    spacing = _check_positive("width", width) / (cols - 1)
+    if links not in ("rods", "springs"):
+        raise ValueError(f"links: expected 'rods' or 'springs', got {links!r}")
+    bend = float(bend)
+    if not (0 <= bend < 2 * np.pi) or (links == "rods" and bend == 0):
+        raise ValueError(
+            f"bend: must be in {'(0' if links == 'rods' else '[0'}, 2 pi) for "
+            f"links={links!r}, got {bend!r}"
+        )
+    # Columns sit on a circular arc, so each row's rods are chords of exact length
+    # `spacing`: the state starts on the constraint manifold.
+    step = bend / (cols - 1)
+    phi = (np.arange(cols) - (cols - 1) / 2) * step
+    if bend > 0:
+        radius = spacing / (2 * np.sin(step / 2))
+        x, y = radius * np.sin(phi), radius * (1 - np.cos(phi))
+    else:
+        x, y = phi * 0 + (np.arange(cols) - (cols - 1) / 2) * spacing, phi * 0
+    z = np.arange(rows) * spacing
+    q = np.stack([np.tile(x, rows), np.tile(y, rows), np.repeat(z, cols)], axis=-1)
+    n = rows * cols
+    masses = jnp.full(n, _check_positive("mass", mass) / n)
+    forces = [Gravity([0.0, -g, 0.0])]
+    if drag:
+        forces.append(Drag(drag))
+    corners = np.array([0, cols - 1])
+    constraints = [Pin(corners, q[corners])]
+    if links == "rods":
+        i, j = grid_edges(rows, cols)
+        constraints.append(Rod(i, j, np.linalg.norm(q[i] - q[j], axis=-1)))
+    else:
+        i, j = grid_edges(rows, cols, diagonals=True)
+        forces.append(Springs(i, j, np.linalg.norm(q[i] - q[j], axis=-1), ks, kd))
+    scene = Scene(masses, forces, constraints, solver=solver or Dense())
+    return scene, State(jnp.asarray(q))
+
+
+# Wires: plain eqx.Modules so their parameters are leaves `jax.grad` reaches, and so
+# `pj.plot` can draw the zero set phi(x) = 0.
+
+
+class Parabola(eqx.Module):
+    """The wire y = curvature x^2 / 2: phi(x) = y - curvature x^2 / 2."""
+
+    curvature: Float[Array, ""]
+
+    def __call__(self, x: Float[Array, " 2"]) -> Float[Array, ""]:
+        return x[1] - 0.5 * self.curvature * x[0] ** 2
+
+
+class Wave(eqx.Module):
+    """The wire y = -amplitude cos(2 pi x / wavelength)."""
+
+    amplitude: Float[Array, ""]
+    wavelength: Float[Array, ""]
+
+    def __call__(self, x):
+        return x[1] + self.amplitude * jnp.cos(2 * jnp.pi * x[0] / self.wavelength)
+
+
+class Ellipse(eqx.Module):
+    """The wire (x / a)^2 + (y / b)^2 = 1, written as a length (to first order)."""
+
+    a: Float[Array, ""]
+    b: Float[Array, ""]
+
+    def __call__(self, x):
+        return (
+            0.5
+            * jnp.sqrt(self.a * self.b)
+            * ((x[0] / self.a) ** 2 + (x[1] / self.b) ** 2 - 1)
+        )
+
+
+class FigureEight(eqx.Module):
+    """The lemniscate of Gerono (x / a)^4 - (x / a)^2 + (y / b)^2 = 0: two lobes
+    side by side that cross at the origin. At the crossing grad phi = 0 and the wire
+    has no normal, so a bead must not reach it."""
+
+    a: Float[Array, ""]
+    b: Float[Array, ""]
+
+    def __call__(self, x):
+        u, w = x[0] / self.a, x[1] / self.b
+        return self.b * (u**4 - u**2 + w**2)
+
+
+def _wire(shape: str, size: float):
+    """(phi, y(x) on the branch the bead starts on) for a named wire."""
+    s = jnp.asarray(size, dtype=float)
+    if shape == "parabola":
+        return Parabola(1 / s), lambda x: 0.5 * x**2 / size
+    if shape == "wave":
+        amplitude, wavelength = 0.25 * size, size
+        return Wave(
+            0.25 * s, s
+        ), lambda x: -amplitude * np.cos(2 * np.pi * x / wavelength)
+    if shape == "ellipse":
+        a, b = size, 0.5 * size
+        return Ellipse(
+            s, 0.5 * s
+        ), lambda x: -b * np.sqrt(np.maximum(1 - (x / a) ** 2, 0))
+    if shape == "figure8":
+        # The lower arc of the right lobe: y = -b u sqrt(1 - u^2), u = x / a.
+        return FigureEight(
+            s, s
+        ), lambda x: -size * (x / size) * np.sqrt(np.maximum(1 - (x / size) ** 2, 0))
+    raise ValueError(
+        f"shape: expected one of {', '.join(map(repr, WIRES))} or a function "
+        f"phi(x: (2,)) -> (), got {shape!r}"
+    )
+
+
+WIRES = ("parabola", "wave", "ellipse", "figure8")
+
+
+def bead_on_wire(
+    shape: str | Callable = "parabola",
+    x0: float = 0.8,
+    g: float = 9.81,
+    mass: float = 1.0,
+    *,
+    size: float = 1.0,
+    speed: float = 0.0,
+):
+    """One bead sliding without friction on a wire phi(x) = 0 in 2D (pj.OnSurface),
+    under gravity, started at x = x0 with `speed` along the wire.
+
+    shape: "parabola" (y = x^2 / (2 size)), "wave" (y = -size/4 cos(2 pi x / size)),
+    "ellipse" (semi-axes size and size/2; the bead starts on the lower half),
+    "figure8" (a lemniscate of width 2 size; the bead starts on the lower arc of the
+    right lobe, 0 < x0 < size, and must not have the energy to climb to the
+    crossing at the origin, where the wire has no normal), or any function
+    phi(x: (2,)) -> () (an eqx.Module keeps its parameters differentiable); the
+    start is then (x0, 0) projected onto the wire.
+    Returns (scene, state0), q of shape (1, 2).
+    """
+    size = _check_positive("size", size)
+    gravity = [Gravity([0.0, -g])]
+    masses = jnp.array([_check_positive("mass", mass)])
+    if callable(shape):
+        phi = shape
+        guess = State(jnp.array([[float(x0), 0.0]]))
+        q = project(Scene(masses, gravity, [OnSurface([0], phi)]), guess).q
+    else:
+        phi, y_of_x = _wire(shape, size)
+        if shape in ("ellipse", "figure8") and not 0 < x0 < size:
+            raise ValueError(
+                f"x0: the {shape} wire's start must lie in (0, size) = (0, {size}), "
+                f"got {x0!r}"
+            )
+        q = jnp.array([[float(x0), float(y_of_x(float(x0)))]])
+    scene = Scene(masses, gravity, [OnSurface([0], phi)])
+    normal = jax.grad(phi)(q[0])
+    tangent = jnp.array([normal[1], -normal[0]]) / jnp.linalg.norm(normal)
+    v = float(speed) * tangent[None]
+    if shape == "figure8" and 0.5 * speed**2 + g * float(q[0, 1]) >= 0:
+        raise ValueError(
+            f"speed: a bead started at x0 = {x0} with speed {speed} could climb to "
+            "the figure eight's crossing at the origin, where the wire has no "
+            "normal; start lower or slower"
+        )
+    return scene, State(q, v)
+
+
+def tinkertoy(
+    side: float = 0.5,
+    mass: float = 1.0,
+    angle: float = np.pi / 3,
+    g: float = 9.81,
+    *,
+    rod_length: float = 0.6,
+):
+    """A rigid equilateral triangle of three point masses held by three rods, hung
+    by one vertex and released at rest at `angle` from the downward vertical.
+
+    rod_length > 0: the vertex hangs by a fourth rod from an immovable pivot, a
+    hinged rigid body that swings chaotically (4 particles, the pivot first).
+    rod_length = 0: the vertex is pinned (pj.Pin) at the origin, a compound
+    pendulum of small-angle period 2 pi sqrt(2 side / (sqrt(3) g)) (3 particles).
+    mass: each vertex's mass. Returns (scene, state0), q of shape (3 or 4, 2).
+    """
+    side = _check_positive("side", side)
+    if rod_length < 0:
+        raise ValueError(f"rod_length: must be >= 0, got {rod_length!r}")
+    down = np.array([np.sin(angle), -np.cos(angle)])
+    across = np.array([-down[1], down[0]])
+    top = rod_length * down
+    # The far edge is perpendicular to the line from the hung vertex down its middle.
+    height = side * np.sqrt(3) / 2
+    tri = np.stack(
+        [
+            top,
+            top + height * down + 0.5 * side * across,
+            top + height * down - 0.5 * side * across,
+        ]
+    )
+    m = _check_positive("mass", mass)
+    gravity = [Gravity([0.0, -g])]
+    if rod_length == 0:
+        rods = Rod([0, 1, 2], [1, 2, 0], side)
+        scene = Scene(jnp.full(3, m), gravity, [Pin([0], [0.0, 0.0]), rods])
+        return scene, State(jnp.asarray(tri))
+    q = np.concatenate([np.zeros((1, 2)), tri])
+    rods = Rod([0, 1, 2, 3], [1, 2, 3, 1], np.array([rod_length, side, side, side]))
+    scene = Scene(jnp.array([jnp.inf, m, m, m]), gravity, [rods])
+    return scene, State(jnp.asarray(q))
+
+
+class Floor(eqx.Module):
+    """A penalty floor: U(q) = ks / 2 sum_i min(y_i - height, 0)^2, a one-sided
+    spring that pushes particles up out of y < height (d = 2: y is axis 1)."""
+
+    ks: Float[Array, ""]
+    height: Float[Array, ""]
+
+    def __call__(self, q: Float[Array, "n d"]) -> Float[Array, ""]:
+        depth = jnp.minimum(q[:, 1] - self.height, 0.0)
+        return 0.5 * self.ks * jnp.sum(depth**2)
+
+
+def jelly(
+    rows: int = 4,
+    cols: int = 4,
+    *,
+    width: float = 0.6,
+    mass: float = 1.0,
+    ks: float = 400.0,
+    kd: float = 0.0,
+    g: float = 9.81,
+    drop: float = 0.5,
+    tilt: float = 0.3,
+    floor_ks: float = 5e3,
+):
+    """A block of rows x cols particles joined by springs along every edge and both
+    diagonals of every cell (so it keeps its shape and wobbles), dropped with a
+    `tilt` (radians) from `drop` above a penalty Floor at y = 0, in 2D.
+
+    width: the block's width; cells are square. mass: the total mass.
+    ks, kd: the springs' stiffness and damping (kd = 0: energy is conserved).
+    floor_ks: the floor's stiffness. Returns (scene, state0), q (rows * cols, 2).
+    """
+    rows = _check_count("rows", rows, 2)
+    cols = _check_count("cols", cols, 2)
+    spacing = _check_positive("width", width) / (cols - 1)
+    r, c = np.meshgrid(np.arange(rows), np.arange(cols), indexing="ij")
+    local = np.stack([c.ravel() * spacing, r.ravel() * spacing], -1)
+    local = local - local.mean(axis=0)
+    rot = np.array([[np.cos(tilt), -np.sin(tilt)], [np.sin(tilt), np.cos(tilt)]])
+    q = local @ rot.T
+    q[:, 1] += drop - q[:, 1].min()
+    i, j = grid_edges(rows, cols, diagonals=True)
+    n = rows * cols
+    forces = [
+        Gravity([0.0, -g]),
+        Springs(i, j, np.linalg.norm(q[i] - q[j], axis=-1), ks, kd),
+        Potential(Floor(jnp.asarray(floor_ks, dtype=float), jnp.zeros(()))),
+    ]
+    scene = Scene(jnp.full(n, _check_positive("mass", mass) / n), forces)
+    return scene, State(jnp.asarray(q))
+
+
+def nbody(
+    n: int = 5,
+    *,
+    G: float = 1.0,
+    mass: float = 1.0,
+    radius: float = 1.0,
+    softening: float = 0.05,
+    seed: int = 0,
+    d: int = 2,
+):
+    """A small gravitating cluster: n bodies of `mass` scattered in a disk (d = 2) or
+    ball (d = 3) of `radius`, each moving on a near-circular orbit about the centre
+    of mass of what lies inside its radius, with a little random velocity, in the
+    centre-of-mass frame (total momentum zero). softening: NBodyGravity's.
+    Returns (scene, state0), q and v of shape (n, d)."""
+    n = _check_count("n", n, 2)
+    if d not in (2, 3):
+        raise ValueError(f"d: the dimension must be 2 or 3, got {d!r}")
+    rng = np.random.default_rng(seed)
+    direction = rng.normal(size=(n, d))
+    direction /= np.linalg.norm(direction, axis=1, keepdims=True)
+    r = _check_positive("radius", radius) * rng.uniform(0.2, 1.0, size=n) ** (1 / d)
+    q = direction * r[:, None]
+    q -= q.mean(axis=0)
+    dist = np.linalg.norm(q, axis=1)
+    inside = (dist[None, :] < dist[:, None]).sum(axis=1) + 0.5  # half of its own
+    m = _check_positive("mass", mass)
+    speed = np.sqrt(G * m * inside / np.maximum(dist, softening))
+    if d == 2:
+        tangent = np.stack([-q[:, 1], q[:, 0]], -1)
+    else:
+        tangent = np.cross(np.array([0.0, 0.0, 1.0]), q)
+    tangent /= np.maximum(np.linalg.norm(tangent, axis=1, keepdims=True), 1e-12)
+    v = tangent * speed[:, None] + 0.1 * rng.normal(size=(n, d)) * speed.mean()
+    v -= v.mean(axis=0)
+    scene = Scene(jnp.full(n, m), [NBodyGravity(G, softening)])
     return scene, State(jnp.asarray(q), jnp.asarray(v))
