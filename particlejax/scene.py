@@ -4,11 +4,13 @@ the multiplier system is solved."""
 from __future__ import annotations
 
 import equinox as eqx
+import jax
+import numpy as np
 from jaxtyping import Array, Float
 
 from . import _checks
 from ._util import inverse_mass
-from .constraints import Constraint
+from .constraints import Constraint, OnSurface, Pin
 from .forces import Force
 from .multipliers import Baumgarte, Dense, MultiplierSolver
 from .state import State
@@ -71,6 +73,7 @@ class Scene(eqx.Module):
             )
         for block in self.forces + self.constraints:
             block.check(self.n)  # indices now; the dimension when a state arrives
+        _check_pins_once(self.constraints)
 
     @property
     def n(self) -> int:
@@ -98,3 +101,62 @@ class Scene(eqx.Module):
                 f"({self.n}, {state.q.shape[-1]})"
             )
         self.check(state.d)
+        _check_normals(self.constraints, state)
+
+
+def _check_pins_once(constraints) -> None:
+    """A particle pinned by two Pin blocks is refused, as within one block: two
+    pins at different points conflict (no state meets both, and a least-squares
+    compromise would move a "fixed" point), two at one point repeat each other."""
+    seen: dict[int, int] = {}
+    for b, block in enumerate(constraints):
+        if not isinstance(block, Pin):
+            continue
+        i = _checks.values(block.i)
+        if i is None:
+            continue  # traced indices: nothing to compare
+        for particle in np.unique(i).tolist():
+            if particle in seen:
+                raise ValueError(
+                    f"constraints: particle {particle} is pinned by constraints"
+                    f"[{seen[particle]}] and constraints[{b}]; two pins of one "
+                    "particle conflict (or repeat each other): pin it once"
+                )
+            seen[particle] = b
+
+
+def _check_normals(constraints, state: State) -> None:
+    """Refuse a state at which a constraint row has no gradient (grad phi = 0 on a
+    wire, an Implicit whose Jacobian row vanishes): there the constraint exerts no
+    force, so the particle would leave it silently."""
+    q = _checks.values(state.q)
+    if q is None or q.ndim != 2 or q.shape[0] == 0:
+        return
+    tiny = 100 * np.finfo(q.dtype).eps
+    for b, block in enumerate(constraints):
+        with jax.ensure_compile_time_eval():
+            rows = block.linearize(state.q, state.v)
+        G = np.asarray(rows.G)
+        if G.shape[0] == 0:
+            continue
+        norm = np.sqrt(np.sum(G.reshape(G.shape[0], -1) ** 2, axis=1))
+        # Library residuals are lengths (gradients of order 1), a user's may have
+        # any unit: relative to the largest row, only a true zero is refused.
+        flat = norm <= tiny * max(1.0, float(norm.max()))
+        if not flat.any():
+            continue
+        r = int(np.argmax(flat))
+        where = np.asarray(rows.index)[r]
+        if isinstance(block, OnSurface):
+            raise ValueError(
+                f"state: grad phi = 0 at bead {r} of constraints[{b}] (OnSurface, "
+                f"particle {int(where[0])} at {q[int(where[0])]}): the wire has no "
+                "normal there, so it cannot hold the bead; start it elsewhere or "
+                "write phi so that grad phi is nonzero on phi = 0"
+            )
+        raise ValueError(
+            f"state: row {r} of constraints[{b}] ({type(block).__name__}) has a zero "
+            "gradient dC/dq at this state: the constraint exerts no force there, so "
+            "it cannot be enforced; move the particles off the singular point or "
+            "write C with a nonzero gradient where C = 0"
+        )
