@@ -3,6 +3,7 @@ the projection of a state onto the constraint manifold."""
 
 from __future__ import annotations
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
@@ -24,12 +25,14 @@ def _over_rows(fn, x: State | Trajectory):
     return fn(q, v)
 
 
+@eqx.filter_jit
 def kinetic_energy(scene: Scene, x: State | Trajectory) -> Float[Array, "*T"]:
     """sum_i m_i |v_i|^2 / 2 over movable particles; shape () or (T,)."""
     m = finite_mass(scene.mass)
     return _over_rows(lambda q, v: 0.5 * jnp.sum(m[:, None] * v * v), x)
 
 
+@eqx.filter_jit
 def potential_energy(scene: Scene, x: State | Trajectory) -> Float[Array, "*T"]:
     """The sum of the conservative forces' potentials; shape () or (T,)."""
 
@@ -44,6 +47,7 @@ def potential_energy(scene: Scene, x: State | Trajectory) -> Float[Array, "*T"]:
     return _over_rows(U, x)
 
 
+@eqx.filter_jit
 def energy(scene: Scene, x: State | Trajectory) -> Float[Array, "*T"]:
     """Kinetic plus potential energy of the conservative forces; shape () or (T,).
 
@@ -52,6 +56,7 @@ def energy(scene: Scene, x: State | Trajectory) -> Float[Array, "*T"]:
     return kinetic_energy(scene, x) + potential_energy(scene, x)
 
 
+@eqx.filter_jit
 def violation(scene: Scene, x: State | Trajectory) -> tuple[Array, Array]:
     """(max |C|, max |J v|) over all constraint rows; each shape () or (T,).
 
@@ -82,6 +87,11 @@ def project(scene: Scene, state: State, *, iterations: int = 20) -> State:
     if not scene.constraints:
         return state
     scene.check_state(state)
+    return _project(scene, state, iterations)
+
+
+@eqx.filter_jit
+def _project(scene: Scene, state: State, iterations: int) -> State:
     w = scene.inverse_mass
     solver = scene.solver
 

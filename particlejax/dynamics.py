@@ -28,24 +28,27 @@ def _solve(scene: Scene, t, state: State):
     Q = applied_force(scene, t, state)
     w = scene.inverse_mass
     if not scene.constraints:
-        return Q, jnp.zeros_like(Q), Info(jnp.array(0))
+        return Q, jnp.zeros_like(Q), Info(jnp.array(0), jnp.array(True))
     lam, jac, info = multipliers(
         scene.constraints, scene.solver, scene.feedback, w, state.q, state.v, Q
     )
     return Q, jac.rmv(lam), info
 
 
+@eqx.filter_jit
 def constraint_force(scene: Scene, t, state: State) -> Float[Array, "n d"]:
     """Qc = J^T lam, shape (n, d): what the constraints add to the forces."""
     return _solve(scene, t, state)[1]
 
 
+@eqx.filter_jit
 def acceleration(scene: Scene, t, state: State) -> Float[Array, "n d"]:
     """dv/dt = W (Q + Qc), shape (n, d); zero for immovable particles."""
     Q, Qc, _ = _solve(scene, t, state)
     return scene.inverse_mass[:, None] * (Q + Qc)
 
 
+@eqx.filter_jit
 def solve_info(scene: Scene, t, state: State) -> Info:
     """The multiplier solve's report (e.g. CG iterations) at one state."""
     return _solve(scene, t, state)[2]

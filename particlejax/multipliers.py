@@ -10,13 +10,19 @@ products J u, J^T lam, the dense J and the diagonal of J W J^T, each costing
 O(nnz). `Dense` and `CG` solve the system behind one interface.
 
 Redundant constraints make J W J^T singular (a rigid triangle with an extra rod, a
-rod between two immovable particles). Both solvers therefore solve the Jacobi-
-scaled, Tikhonov-regularised system (A + eps D) lam = b, D = diag(A) (ones where a
-row touches only immovable particles), eps a small multiple of the dtype's epsilon:
-positive definite always, and equal to A lam = b to working precision whenever A is
-not singular. Where A is singular, lam's component in the null space of A is left
-small and J^T of it vanishes, so the accelerations are those of the least-squares
-answer.
+rod between two immovable particles), and a taut straight row of rods under a
+transverse load makes it singular with b outside its range. Both solvers therefore
+solve the Tikhonov-regularised system M = A + eps D, D = diag(A) (ones for rows
+that touch only immovable particles), eps = sqrt(dtype epsilon), with one step of
+iterated refinement:
+
+    lam1 = M^-1 b,   lam = lam1 + M^-1 (eps D lam1).
+
+M is positive definite always. In the range of A the error is (eps / lambda)^2,
+below working precision for any well-posed system; in its null space lam grows
+only like b / eps, where J^T of it vanishes (a null vector x of A has
+W^(1/2) J^T x = 0), so the accelerations are those of the least-squares answer
+and nothing overflows.
 """
 
 from __future__ import annotations
@@ -28,7 +34,7 @@ import jax
 import jax.numpy as jnp
 import lineax as lx
 import numpy as np
-from jaxtyping import Array, Float, Int
+from jaxtyping import Array, Bool, Float, Int
 
 from . import _checks
 from .constraints import Rows
@@ -111,7 +117,7 @@ def linearize(constraints, q, v) -> Jacobian:
 
 
 def _regularisation(dtype):
-    return 100 * jnp.finfo(dtype).eps
+    return float(jnp.finfo(dtype).eps) ** 0.5
 
 
 def _scale(jac: Jacobian, w):
@@ -121,9 +127,14 @@ def _scale(jac: Jacobian, w):
 
 
 class Info(eqx.Module):
-    """What a multiplier solve reports: iterations (0 for a direct solve), shape ()."""
+    """What a multiplier solve reports.
+
+    iterations: CG iterations (0 for a direct solve), shape ().
+    converged: whether the tolerance was met, shape ().
+    """
 
     iterations: Int[Array, ""]
+    converged: Bool[Array, ""]
 
 
 class MultiplierSolver(eqx.Module):
@@ -146,12 +157,16 @@ class Dense(MultiplierSolver):
         J = jac.dense().reshape(jac.m, -1)
         A = (J * jnp.repeat(w, J.shape[1] // w.shape[0])) @ J.T
         s = 1 / jnp.sqrt(_scale(jac, w))
+        eps = _regularisation(A.dtype)
         # Jacobi scaling makes the diagonal one, so eps is relative to every row
         # however its masses compare with the others'.
-        A = s[:, None] * A * s[None, :] + _regularisation(A.dtype) * jnp.eye(jac.m)
-        op = lx.MatrixLinearOperator(A, lx.positive_semidefinite_tag)
-        y = lx.linear_solve(op, s * b, lx.Cholesky()).value
-        return s * y, Info(jnp.array(0))
+        M = s[:, None] * A * s[None, :] + eps * jnp.eye(jac.m, dtype=A.dtype)
+        op = lx.MatrixLinearOperator(M, lx.positive_semidefinite_tag)
+        solver = lx.Cholesky()
+        state = solver.init(op, {})  # factorise once, solve twice
+        y1 = lx.linear_solve(op, s * b, solver, state=state).value
+        y = y1 + lx.linear_solve(op, eps * y1, solver, state=state).value
+        return s * y, Info(jnp.array(0), jnp.array(True))
 
 
 class CG(MultiplierSolver):
@@ -162,7 +177,8 @@ class CG(MultiplierSolver):
 
     rtol, atol: stopping tolerances; None means eps**0.75 of the dtype
     (about 2e-12 in float64, 6e-6 in float32).
-    max_steps: iteration cap; None means 10 m. Reaching it raises an error.
+    max_steps: iteration cap per solve; None means 10 m. Reaching it does not
+    raise: `Info.converged` (see `pj.solve_info`) reports it.
     """
 
     rtol: float | None = eqx.field(static=True, default=None)
@@ -192,20 +208,39 @@ class CG(MultiplierSolver):
             matvec, jax.ShapeDtypeStruct(b.shape, b.dtype), lx.positive_semidefinite_tag
         )
         tol = float(jnp.finfo(b.dtype).eps) ** 0.75
-        solver = lx.CG(
-            rtol=tol if self.rtol is None else self.rtol,
-            atol=tol if self.atol is None else self.atol,
-            max_steps=self.max_steps,
+        rtol = tol if self.rtol is None else self.rtol
+        # lineax tests every row against atol + rtol |b_i|: an atol on the scale of
+        # the largest row keeps rows with b_i = 0 from demanding the impossible.
+        atol = (
+            jax.lax.stop_gradient(rtol * jnp.max(jnp.abs(b), initial=0.0))
+            if self.atol is None
+            else self.atol
         )
+        solver = lx.CG(rtol=rtol, atol=atol, max_steps=self.max_steps)
         options = {
+            # The preconditioner shapes the iterations, not the answer: no gradient.
             "preconditioner": lx.TaggedLinearOperator(
-                lx.DiagonalLinearOperator(1 / D), lx.positive_semidefinite_tag
+                lx.DiagonalLinearOperator(jax.lax.stop_gradient(1 / ((1 + eps) * D))),
+                lx.positive_semidefinite_tag,
             )
         }
         if lam0 is not None:
-            options["y0"] = lam0
-        sol = lx.linear_solve(op, b, solver, options=options)
-        return sol.value, Info(sol.stats["num_steps"])
+            options["y0"] = jax.lax.stop_gradient(lam0)
+        # throw=False: a singular system with b outside the range of A (a taut row
+        # of rods under a transverse load) cannot meet the tolerance, yet its
+        # iterate gives the least-squares accelerations; Info says so instead.
+        first = lx.linear_solve(op, b, solver, options=options, throw=False)
+        options = {"preconditioner": options["preconditioner"]}
+        correction = eps * D * first.value
+        solver = eqx.tree_at(
+            lambda s: s.atol, solver, rtol * jnp.max(jnp.abs(correction))
+        )
+        refine = lx.linear_solve(op, correction, solver, options=options, throw=False)
+        steps = first.stats["num_steps"] + refine.stats["num_steps"]
+        ok = (first.result == lx.RESULTS.successful) & (
+            refine.result == lx.RESULTS.successful
+        )
+        return first.value + refine.value, Info(steps, ok)
 
 
 class Baumgarte(eqx.Module):

@@ -1,0 +1,147 @@
+"""The multiplier system and its two solvers (float64)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import particlejax as pj
+
+
+def cloth(rows, cols, solver):
+    """A rows x cols grid of unit masses joined by rods, top corners pinned closer
+    than the cloth is wide, so the top row sags (a taut straight row is singular).
+    The grid is off the manifold; `pj.project` puts it on."""
+    idx = np.arange(rows * cols).reshape(rows, cols)
+    i = np.concatenate([idx[:, :-1].ravel(), idx[:-1, :].ravel()])
+    j = np.concatenate([idx[:, 1:].ravel(), idx[1:, :].ravel()])
+    x, y = np.meshgrid(np.arange(cols, dtype=float), -np.arange(rows, dtype=float))
+    q = jnp.asarray(np.stack([x.ravel(), y.ravel()], 1) * 0.1)
+    corners = np.array([idx[0, 0], idx[0, -1]])
+    pins = q[corners] * jnp.array([0.8, 1.0])
+    scene = pj.Scene(
+        jnp.ones(rows * cols),
+        [pj.Gravity([0.0, -9.81])],
+        [pj.Rod(i, j, 0.1), pj.Pin(corners, pins)],
+        solver=solver,
+    )
+    return scene, q
+
+
+def test_dense_and_cg_agree_on_a_10x10_cloth():
+    scene, q = cloth(10, 10, pj.Dense())
+    rng = np.random.default_rng(1)
+    # Crumpled a little, so no row of rods is taut and straight (that case is
+    # singular with no exact answer; see test_taut_row_...).
+    q = q + 0.02 * jnp.asarray(rng.normal(size=q.shape))
+    state = pj.project(scene, pj.State(q, jnp.asarray(rng.normal(size=q.shape))))
+    a_dense = pj.acceleration(scene, 0.0, state)
+    a_cg = pj.acceleration(eqx_replace_solver(scene, pj.CG()), 0.0, state)
+    assert float(jnp.max(jnp.abs(a_dense))) > 1.0  # a real test: large accelerations
+    np.testing.assert_allclose(a_cg, a_dense, atol=1e-10)
+
+
+def eqx_replace_solver(scene, solver):
+    import equinox as eqx
+
+    return eqx.tree_at(lambda s: s.solver, scene, solver)
+
+
+def test_constraint_force_keeps_acceleration_on_the_manifold():
+    # With C = 0 and J v = 0, J a + Jdot v = 0 exactly when feedback is off.
+    scene, q = cloth(3, 4, pj.Dense())
+    rng = np.random.default_rng(2)
+    q = q + 0.02 * jnp.asarray(rng.normal(size=q.shape))
+    state = pj.project(scene, pj.State(q, jnp.asarray(rng.normal(size=q.shape))))
+    a = pj.acceleration(scene, 0.0, state)
+    jac = pj.multipliers.linearize(scene.constraints, state.q, state.v)
+    np.testing.assert_allclose(jac.mv(a) + jac.jdotv, 0.0, atol=1e-9)
+
+
+@pytest.mark.parametrize("solver", [pj.Dense(), pj.CG()], ids=["Dense", "CG"])
+def test_redundant_rigid_triangle_gives_the_exact_free_fall(solver):
+    # A rigid triangle with every rod doubled: J W J^T is singular. Under gravity
+    # alone the constraint forces are zero and every particle falls at g.
+    q = jnp.array([[0.0, 0.0], [1.0, 0.0], [0.5, 0.8]])
+    lengths = jnp.linalg.norm(q[jnp.array([0, 1, 2])] - q[jnp.array([1, 2, 0])], axis=1)
+    rods = pj.Rod(
+        [0, 1, 2, 0, 1, 2], [1, 2, 0, 1, 2, 0], jnp.concatenate([lengths, lengths])
+    )
+    scene = pj.Scene(
+        jnp.array([1.0, 2.0, 3.0]), [pj.Gravity([0.0, -9.81])], [rods], solver=solver
+    )
+    a = pj.acceleration(scene, 0.0, pj.State(q))
+    np.testing.assert_allclose(a, jnp.tile(jnp.array([0.0, -9.81]), (3, 1)), atol=1e-9)
+
+
+@pytest.mark.parametrize("solver", [pj.Dense(), pj.CG()], ids=["Dense", "CG"])
+def test_redundant_spinning_triangle_keeps_its_centripetal_forces(solver):
+    q = jnp.array([[1.0, 0.0], [-0.5, np.sqrt(3) / 2], [-0.5, -np.sqrt(3) / 2]])
+    omega = 2.0
+    v = omega * jnp.stack([-q[:, 1], q[:, 0]], 1)
+    side = float(np.sqrt(3))
+    single = pj.Scene(
+        jnp.ones(3), [], [pj.Rod([0, 1, 2], [1, 2, 0], side)], solver=solver
+    )
+    double = pj.Scene(
+        jnp.ones(3), [], [pj.Rod([0, 1, 2, 2], [1, 2, 0, 0], side)], solver=solver
+    )
+    a1 = pj.acceleration(single, 0.0, pj.State(q, v))
+    a2 = pj.acceleration(double, 0.0, pj.State(q, v))
+    np.testing.assert_allclose(a1, -(omega**2) * q, atol=1e-9)  # uniform rotation
+    np.testing.assert_allclose(a2, a1, atol=1e-9)
+
+
+def test_rod_between_immovable_particles_is_harmless():
+    scene = pj.Scene(
+        jnp.array([jnp.inf, jnp.inf, 1.0]),
+        [pj.Gravity([0.0, -9.81])],
+        [pj.Rod([0, 1], [1, 2], 1.0)],
+    )
+    q = jnp.array([[0.0, 0.0], [1.0, 0.0], [1.0, -1.0]])
+    a = pj.acceleration(scene, 0.0, pj.State(q))
+    np.testing.assert_allclose(a, 0.0, atol=1e-12)  # bob hangs straight down, at rest
+
+
+@pytest.mark.parametrize("solver", [pj.Dense(), pj.CG()], ids=["Dense", "CG"])
+def test_taut_row_under_transverse_load_gives_least_squares_accelerations(solver):
+    # Three rods in a straight row between two pins, gravity across it: J W J^T is
+    # singular and b is not in its range (the tension would be infinite). The
+    # least-squares answer: the middle particles fall freely at first order, the
+    # pinned ends stay.
+    q = jnp.array([[0.0, 0.0], [1.0, 0.0], [2.0, 0.0], [3.0, 0.0]])
+    scene = pj.Scene(
+        jnp.ones(4),
+        [pj.Gravity([0.0, -9.81])],
+        [pj.Rod([0, 1, 2], [1, 2, 3], 1.0), pj.Pin([0, 3], q[jnp.array([0, 3])])],
+        solver=solver,
+    )
+    a = pj.acceleration(scene, 0.0, pj.State(q))
+    assert np.all(np.isfinite(a))
+    np.testing.assert_allclose(a[jnp.array([0, 3])], 0.0, atol=1e-6)
+    np.testing.assert_allclose(
+        a[jnp.array([1, 2])], jnp.array([[0.0, -9.81]] * 2), atol=1e-6
+    )
+
+
+def test_cg_reports_iterations():
+    scene, q = cloth(4, 4, pj.CG())
+    rng = np.random.default_rng(3)
+    q = q + 0.01 * jnp.asarray(rng.normal(size=q.shape))
+    state = pj.project(scene, pj.State(q))
+    info = pj.solve_info(scene, 0.0, state)
+    assert bool(info.converged)
+    assert 1 <= int(info.iterations) <= 2 * 10 * 28
+
+
+def test_no_constraints_means_no_solve():
+    scene = pj.Scene(jnp.ones(3), [pj.Gravity([0.0, -1.0])])
+    jaxpr = jax.make_jaxpr(lambda s: pj.acceleration(scene, 0.0, s))(
+        pj.State(jnp.zeros((3, 2)))
+    )
+    text = str(jaxpr)
+    assert (
+        "cholesky" not in text
+        and "while" not in text
+        and "triangular_solve" not in text
+    )
