@@ -248,15 +248,21 @@ class Baumgarte(eqx.Module):
     numerical drift back to C = 0.
 
     ks: stiffness (1/time^2) >= 0, shape (). kd: damping (1/time) >= 0, shape ().
-    Defaults are critically damped (kd = 2 sqrt(ks)) with a time constant of 0.1 s,
-    slow beside any explicit step that resolves the motion (dt = 1e-3 gives
-    ks dt^2 = 1e-4), so the feedback never limits the step size.
+    Defaults: ks = 1000, kd = 2 sqrt(ks) ~ 63.2, critically damped with a time
+    constant 1/sqrt(ks) ~ 0.03 s, chosen by the drift study of `particlejax.bench`
+    (8-link chain, RK4, 100 s; `python -m particlejax.bench`): at dt = 1e-3 it
+    gave max |C| 2.7e-8, ten times less than ks = 100, kd = 20 (2.6e-7), against
+    2.1e-3 with no feedback, and ten times less energy drift; at dt = 1e-2 it
+    still had the least drift (2.3e-4). Stiffer gains did worse (ks = 1e4 doubles
+    the drift, ks = 1e5 blows up at dt = 1e-2): the feedback's own rate sqrt(ks)
+    must stay well inside the step's stability limit, sqrt(ks) dt <~ 0.3.
     """
 
     ks: Float[Array, ""]
     kd: Float[Array, ""]
 
-    def __init__(self, ks=100.0, kd=20.0):
+    # Critically damped: kd = 2 sqrt(ks). See the docstring for the measurement.
+    def __init__(self, ks=1000.0, kd=2 * 1000.0**0.5):
         self.ks = _checks.as_float("Baumgarte.ks", ks, ndim=0)
         self.kd = _checks.as_float("Baumgarte.kd", kd, ndim=0)
         _checks.check_nonnegative("Baumgarte.ks", self.ks)
