@@ -55,6 +55,8 @@ class SimulationError(RuntimeError):
 
 
 def _number(name: str, x, *, positive=True) -> float:
+    if isinstance(x, (str, bytes, bool)) or x is None:
+        raise TypeError(f"{name}: expected a number, got {x!r}")
     if isinstance(x, jax.core.Tracer):
         raise TypeError(
             f"{name}: must be a concrete number, not a traced value (it fixes the "
@@ -113,8 +115,10 @@ def _check_separable(scene: Scene, state: State) -> None:
             "multiplier system needs velocities); use pj.RK4() or another solver"
         )
     a = lambda v: applied_force(scene, 0.0, State(state.q, v))
+    # A random direction: a uniform one would miss forces on relative velocity.
+    u = np.random.default_rng(0).normal(size=state.v.shape).astype(state.v.dtype)
     with jax.ensure_compile_time_eval():
-        _, dadv = jax.jvp(a, (state.v,), (jnp.ones_like(state.v),))
+        _, dadv = jax.jvp(a, (state.v,), (jnp.asarray(u),))
     if _checks.concrete(dadv) and np.any(np.asarray(dadv) != 0):
         raise ValueError(
             "solver: diffrax.SemiImplicitEuler() needs forces independent of "

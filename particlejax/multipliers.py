@@ -164,8 +164,11 @@ class Dense(MultiplierSolver):
         op = lx.MatrixLinearOperator(M, lx.positive_semidefinite_tag)
         solver = lx.Cholesky()
         state = solver.init(op, {})  # factorise once, solve twice
-        y1 = lx.linear_solve(op, s * b, solver, state=state).value
-        y = y1 + lx.linear_solve(op, eps * y1, solver, state=state).value
+        # throw=False: a blown-up state must reach simulate's non-finite check,
+        # which names the time, rather than stop here inside lineax.
+        solve = lambda r: lx.linear_solve(op, r, solver, state=state, throw=False).value
+        y1 = solve(s * b)
+        y = y1 + solve(eps * y1)
         return s * y, Info(jnp.array(0), jnp.array(True))
 
 

@@ -1,0 +1,243 @@
+"""Rollouts through diffrax: invariants, solvers, transformations and failures
+(float64)."""
+
+import diffrax
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import particlejax as pj
+
+
+def test_double_pendulum_conserves_energy_with_rk4():
+    scene, state0 = pj.scenes.double_pendulum()
+    traj = pj.simulate(scene, state0, 10.0, 1e-3, save_every=100)
+    E = pj.energy(scene, traj)
+    # Released at rest at height 0, E = 0: measure the drift against the kinetic
+    # energy the swing reaches.
+    scale = float(pj.kinetic_energy(scene, traj).max())
+    drift = float(jnp.max(jnp.abs(E - E[0]))) / scale
+    assert scale > 10.0
+    assert drift <= 1e-8
+    assert float(jnp.ptp(traj.q[:, 2, 1])) > 1.0  # it really swung
+
+
+@pytest.mark.parametrize("damping", ["drag", "spring"])
+def test_energy_never_increases_with_damping(damping):
+    if damping == "drag":
+        scene = pj.Scene(
+            jnp.array([jnp.inf, 1.0, 1.0]),
+            [pj.Gravity([0.0, -9.81]), pj.Drag(0.3)],
+            [pj.Rod([0, 1], [1, 2], 1.0)],
+        )
+        state0 = pj.State(jnp.array([[0.0, 0.0], [1.0, 0.0], [2.0, 0.0]]))
+    else:
+        scene, state0 = pj.scenes.spring(ks=50.0, kd=0.4, stretch=0.3)
+    traj = pj.simulate(scene, state0, 5.0, 1e-3, save_every=10)
+    E = np.asarray(pj.energy(scene, traj))
+    assert np.all(np.diff(E) <= 1e-9 * abs(E[0]) + 1e-12)
+    assert E[-1] < E[0] - 0.01 * abs(E[0] - E.min() + 1.0)
+
+
+def test_chain_of_8_keeps_constraints_with_default_feedback():
+    scene, state0 = pj.scenes.chain(8)
+    traj = pj.simulate(scene, state0, 10.0, 1e-3, save_every=10)
+    c, cdot = pj.violation(scene, traj)
+    assert float(c.max()) <= 1e-6
+    assert float(cdot.max()) <= 1e-5
+
+
+def test_constraint_forces_do_no_work_on_a_fixed_wire():
+    # A bead on a parabolic wire, started on it: the wire's force stays normal to
+    # the motion, so Qc . v ~ 0 and energy is kept.
+    scene = pj.Scene(
+        jnp.array([1.0]),
+        [pj.Gravity([0.0, -9.81])],
+        [pj.OnSurface([0], lambda x: x[1] - x[0] ** 2)],
+    )
+    state0 = pj.State(jnp.array([[1.0, 1.0]]))
+    traj = pj.simulate(scene, state0, 3.0, 1e-3, save_every=20)
+    power = jax.vmap(
+        lambda q, v: jnp.sum(pj.constraint_force(scene, 0.0, pj.State(q, v)) * v)
+    )(traj.q, traj.v)
+    force = jax.vmap(
+        lambda q, v: jnp.abs(pj.constraint_force(scene, 0.0, pj.State(q, v))).max()
+    )(traj.q, traj.v)
+    assert float(force.max()) > 1.0  # the wire does push
+    assert float(jnp.abs(power).max()) <= 1e-7
+    E = pj.energy(scene, traj)
+    assert float(jnp.abs(E - E[0]).max()) <= 1e-8
+
+
+@pytest.mark.parametrize(
+    "solver, controller",
+    [
+        (diffrax.Euler(), None),
+        (diffrax.Midpoint(), None),
+        (diffrax.Heun(), None),
+        (diffrax.Tsit5(), diffrax.PIDController(rtol=1e-10, atol=1e-10)),
+        (diffrax.Dopri8(), diffrax.PIDController(rtol=1e-10, atol=1e-10)),
+        (diffrax.Kvaerno5(), diffrax.PIDController(rtol=1e-8, atol=1e-8)),
+        (diffrax.Kvaerno5(), None),
+    ],
+    ids=[
+        "Euler",
+        "Midpoint",
+        "Heun",
+        "Tsit5-PID",
+        "Dopri8-PID",
+        "Kvaerno5-PID",
+        "Kvaerno5",
+    ],
+)
+def test_every_diffrax_solver_goes_through_the_same_call(solver, controller):
+    scene, state0 = pj.scenes.pendulum(angle=1.0)
+    reference = pj.simulate(scene, state0, 1.0, 1e-3, save_every=500)
+    dt = 1e-4 if isinstance(solver, diffrax.Euler) else 1e-3
+    traj = pj.simulate(
+        scene,
+        state0,
+        1.0,
+        dt,
+        solver=solver,
+        stepsize_controller=controller,
+        save_every=int(0.5 / dt),
+    )
+    assert traj.q.shape == reference.q.shape == (3, 2, 2)
+    np.testing.assert_allclose(traj.t, reference.t, atol=1e-12)
+    tol = 1e-3 if isinstance(solver, diffrax.Euler) else 1e-5
+    np.testing.assert_allclose(traj.q, reference.q, atol=tol)
+
+
+def test_semi_implicit_euler_is_refused_where_it_cannot_apply():
+    scene, state0 = pj.scenes.pendulum()
+    with pytest.raises(ValueError, match="SemiImplicitEuler"):
+        pj.simulate(scene, state0, 1.0, 1e-3, solver=diffrax.SemiImplicitEuler())
+    scene, state0 = pj.scenes.spring(kd=0.1)
+    with pytest.raises(ValueError, match="velocity"):
+        pj.simulate(scene, state0, 1.0, 1e-3, solver=diffrax.SemiImplicitEuler())
+
+
+def test_save_every_keeps_exact_steps_and_t1():
+    scene, state0 = pj.scenes.spring()
+    full = pj.simulate(scene, state0, 1.0, 1e-2)
+    sparse = pj.simulate(scene, state0, 1.0, 1e-2, save_every=30)
+    assert full.q.shape[0] == 101
+    np.testing.assert_allclose(sparse.t, [0.0, 0.3, 0.6, 0.9, 1.0], atol=1e-12)
+    np.testing.assert_array_equal(sparse.q[:4], full.q[::30])
+    np.testing.assert_array_equal(sparse.q[-1], full.q[-1])
+
+
+def test_simulate_inside_jit_vmap_and_grad():
+    def final_x(ks):
+        scene, state0 = pj.scenes.spring(ks=ks, stretch=0.1)
+        return pj.simulate(scene, state0, 0.5, 1e-3, save_every=500).q[-1, 1, 0]
+
+    exact = lambda ks: 1.0 + 0.1 * jnp.cos(jnp.sqrt(ks) * 0.5)
+    ks = jnp.array([20.0, 40.0, 80.0])
+    np.testing.assert_allclose(jax.jit(jax.vmap(final_x))(ks), exact(ks), atol=1e-9)
+    np.testing.assert_allclose(
+        jax.grad(final_x)(40.0), jax.grad(exact)(40.0), rtol=1e-6
+    )
+
+
+def test_stiff_spring_with_euler_raises_the_blow_up_error():
+    scene, state0 = pj.scenes.spring(ks=1e6)
+    with pytest.raises(
+        pj.SimulationError, match=r"non-finite.*t = .*smaller dt.*implicit"
+    ):
+        pj.simulate(scene, state0, 10.0, 1e-2, solver=diffrax.Euler())
+
+
+def test_blow_up_inside_jit_raises_too():
+    scene, state0 = pj.scenes.spring(ks=1e6)
+    run = jax.jit(lambda s: pj.simulate(scene, s, 10.0, 1e-2, solver=diffrax.Euler()).q)
+    with pytest.raises(Exception, match="non-finite"):
+        jax.block_until_ready(run(state0))
+
+
+def test_throw_false_keeps_rows_before_a_blow_up():
+    scene, state0 = pj.scenes.spring(ks=1e6)
+    traj = pj.simulate(scene, state0, 10.0, 1e-2, solver=diffrax.Euler(), throw=False)
+    assert int(traj.status.code) == pj.state.NONFINITE
+    kept = traj.completed()
+    assert 0 < len(kept) < len(traj)
+    assert float(kept.t[-1]) < float(traj.status.t) <= float(kept.t[-1]) + 1e-2 + 1e-12
+    assert np.all(np.isfinite(kept.q))
+
+
+def test_constrained_blow_up_is_reported_not_raised_inside_the_solve():
+    # An absurd step for a chain: the state goes non-finite through the multiplier
+    # solve, and simulate (not lineax) reports it with the time.
+    scene, state0 = pj.scenes.chain(4)
+    with pytest.raises(pj.SimulationError, match="non-finite"):
+        pj.simulate(scene, state0, 200.0, 0.5, solver=diffrax.Euler())
+
+
+def test_state_off_the_manifold_is_refused_and_project_fixes_it():
+    scene, state0 = pj.scenes.chain(3)
+    bad = pj.State(state0.q * 1.01, state0.v + 0.1)
+    with pytest.raises(ValueError, match="pj.project"):
+        pj.simulate(scene, bad, 1.0, 1e-3)
+    fixed = pj.project(scene, bad)
+    c, cdot = pj.violation(scene, fixed)
+    assert float(c) <= 1e-12 and float(cdot) <= 1e-12
+    assert float(fixed.q[0, 0]) == 0.0  # the immovable pivot did not move
+    pj.simulate(scene, fixed, 0.1, 1e-3)
+
+
+def test_adaptive_save_grid_and_max_steps_error():
+    scene, state0 = pj.scenes.pendulum(angle=1.0)
+    traj = pj.simulate(
+        scene,
+        state0,
+        1.0,
+        0.1,
+        solver=diffrax.Tsit5(),
+        stepsize_controller=diffrax.PIDController(rtol=1e-8, atol=1e-8),
+    )
+    np.testing.assert_allclose(traj.t, np.linspace(0, 1, 11), atol=1e-12)
+    with pytest.raises(pj.SimulationError, match="max_steps"):
+        pj.simulate(
+            scene,
+            state0,
+            1.0,
+            0.1,
+            solver=diffrax.Tsit5(),
+            stepsize_controller=diffrax.PIDController(rtol=1e-12, atol=1e-12),
+            max_steps=5,
+        )
+
+
+def test_progress_bar_runs(capsys):
+    scene, state0 = pj.scenes.spring()
+    traj = pj.simulate(scene, state0, 0.1, 1e-3, progress=True)
+    assert int(traj.status.code) == 0
+    assert "100" in capsys.readouterr().err  # tqdm writes its bar to stderr
+
+
+def test_dtype_is_preserved_in_float32():
+    with jax.enable_x64(False):
+        scene, state0 = pj.scenes.pendulum()
+        traj = pj.simulate(scene, state0, 0.1, 1e-3)
+        assert traj.q.dtype == jnp.float32
+        assert float(pj.violation(scene, traj)[0].max()) < 1e-4
+
+
+@pytest.mark.parametrize(
+    "bad, match",
+    [
+        ({"t1": 0.0}, "t1"),
+        ({"t1": -1.0}, "t1"),
+        ({"dt": 0.0}, "dt"),
+        ({"dt": float("nan")}, "dt"),
+        ({"save_every": 0}, "save_every"),
+        ({"t1": "1"}, "t1"),
+    ],
+)
+def test_bad_rollout_arguments(bad, match):
+    scene, state0 = pj.scenes.spring()
+    kwargs = {"t1": 1.0, "dt": 1e-2} | bad
+    with pytest.raises((ValueError, TypeError), match=match):
+        pj.simulate(scene, state0, **kwargs)
