@@ -1,0 +1,425 @@
+"""Pictures of scenes: draw a state, plot energy and constraint violation over time,
+and animate a trajectory to GIF, MP4 or HTML.
+
+    draw(scene, state)              particles sized by mass, springs as zigzags or
+                                    thin lines, rods as thick lines, wires and pins
+    energy(scene, traj)             E(t) - E(0): the drift of the conserved energy
+    violation(scene, traj)          max |C| and max |J v| on a log scale
+    diagnostics(scene, traj)        both, side by side, in one figure
+    animate(scene, traj, path)      a movie at a target frame rate (frames are
+                                    picked from the trajectory, not one per step)
+
+matplotlib (and Pillow, for GIFs) are the optional `plot` extra: they are imported
+inside the functions, so `import particlejax` never needs them. A 3D scene is drawn
+in an orthographic projection from `view = (azimuth, elevation)` in degrees.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .constraints import OnCircle, OnSurface, Pin, Rod
+from .diagnostics import energy as _energy
+from .diagnostics import violation as _violation
+from .forces import Potential, Springs
+from .scene import Scene
+from .state import State, Trajectory
+
+if TYPE_CHECKING:
+    from matplotlib.axes import Axes
+    from matplotlib.figure import Figure
+
+VIEW = (-30.0, 25.0)  # azimuth, elevation (degrees) for 3D scenes
+ZIGZAG_MAX = 40  # more springs than this are drawn as plain thin lines
+FORMATS = (".gif", ".mp4", ".html")
+
+_ROD = dict(color="#333333", linewidth=2.6, zorder=2, capstyle="round")
+_SPRING = dict(color="#d9822b", linewidth=1.0, zorder=1)
+_WIRE = dict(color="#8a8a8a", linewidth=1.2, zorder=0)
+_PARTICLE = "#2b6cb0"
+
+
+def _pyplot():
+    try:
+        import matplotlib.pyplot as plt
+    except ImportError:  # pragma: no cover - the extra is missing
+        raise ImportError(
+            "particlejax.plot needs matplotlib: pip install 'particlejax[plot]'"
+        ) from None
+    return plt
+
+
+def project(q, view=None) -> np.ndarray:
+    """Screen coordinates of points q, shape (..., d) -> (..., 2).
+
+    d = 2: q itself. d = 3: an orthographic view from `view` = (azimuth,
+    elevation) in degrees, y up: azimuth turns about y, elevation tilts the view
+    down onto the x-z plane.
+    """
+    q = np.asarray(q, dtype=float)
+    if q.shape[-1] == 2:
+        return q
+    az, el = np.radians(VIEW if view is None else view)
+    x, y, z = q[..., 0], q[..., 1], q[..., 2]
+    across = x * np.cos(az) + z * np.sin(az)
+    depth = -x * np.sin(az) + z * np.cos(az)
+    up = y * np.cos(el) + depth * np.sin(el)
+    return np.stack([across, up], axis=-1)
+
+
+def _zigzag(a, b, turns: int = 6, width: float = 0.06):
+    """Zigzag polylines from a to b, shapes (s, 2) -> (s, 2 turns + 3, 2): straight
+    lead-ins at both ends, `turns` teeth of half-width `width` times the length."""
+    seg = b - a
+    length = np.linalg.norm(seg, axis=-1, keepdims=True)
+    normal = np.stack([-seg[:, 1], seg[:, 0]], -1) / np.maximum(length, 1e-12)
+    s = np.concatenate([[0.0], np.linspace(0.15, 0.85, 2 * turns + 1), [1.0]])
+    side = np.zeros_like(s)
+    side[2:-2] = np.where(np.arange(2 * turns - 1) % 2 == 0, 1.0, -1.0)
+    return (
+        a[:, None, :]
+        + s[None, :, None] * seg[:, None, :]
+        + (width * side)[None, :, None] * length[:, None, :] * normal[:, None, :]
+    )
+
+
+def _floors(scene: Scene):
+    """Heights of the scene's penalty floors (pj.scenes.Floor), for d = 2."""
+    from .scenes import Floor
+
+    return [
+        float(f.U.height)
+        for f in scene.forces
+        if isinstance(f, Potential) and isinstance(f.U, Floor)
+    ]
+
+
+def _limits(scene: Scene, points: np.ndarray, view):
+    """Square axis limits ((x0, x1), (y0, y1)) holding points (..., 2), the pins
+    and the circular wires, with a margin."""
+    pts = [points.reshape(-1, 2)]
+    for c in scene.constraints:
+        if isinstance(c, Pin):
+            pts.append(project(c.at, view))
+        elif isinstance(c, OnCircle) and c.center.shape[-1] == 2:
+            center, r = np.asarray(c.center), np.asarray(c.radius)[:, None]
+            pts += [center - r, center + r]
+    if any(isinstance(c, OnSurface) for c in scene.constraints):
+        # A wire runs beyond the bead: show it symmetric about the origin, where
+        # the catalog's wires are centred.
+        pts.append(-pts[0])
+    pts = np.concatenate(pts)
+    pts = pts[np.all(np.isfinite(pts), axis=-1)]
+    lo, hi = pts.min(axis=0), pts.max(axis=0)
+    for h in _floors(scene):
+        lo[1] = min(lo[1], h)
+    mid, half = (lo + hi) / 2, (hi - lo).max() / 2
+    half = 1.15 * half + 0.1 * max(half, 1e-3) + 0.05
+    return (mid[0] - half, mid[0] + half), (mid[1] - half, mid[1] + half)
+
+
+class _Painter:
+    """The artists of one scene on one Axes, updated in place frame by frame."""
+
+    def __init__(self, scene: Scene, ax, d: int, view, limits, *, zigzag, trail):
+        from matplotlib.collections import LineCollection
+        from matplotlib.patches import Circle
+
+        self.scene, self.ax, self.view, self.trail = scene, ax, view, trail
+        (x0, x1), (y0, y1) = limits
+        ax.set_xlim(x0, x1)
+        ax.set_ylim(y0, y1)
+        ax.set_aspect("equal")
+        ax.set_xticks([])
+        ax.set_yticks([])
+
+        # Static furniture: wires, pins, floors.
+        for c in scene.constraints:
+            if isinstance(c, OnCircle) and d == 2:
+                for center, r in zip(
+                    np.asarray(c.center), np.asarray(c.radius), strict=True
+                ):
+                    ax.add_patch(Circle(center, r, fill=False, **_WIRE))
+            elif isinstance(c, OnSurface) and d == 2:
+                self._contour(c.phi, limits)
+            elif isinstance(c, Pin):
+                at = project(c.at, view)
+                ax.scatter(*at.T, s=110, marker="^", c="#666666", zorder=0.5)
+        for h in _floors(scene):
+            ax.axhspan(y0, h, color="#e2e2e2", zorder=-1)
+            ax.axhline(h, **_WIRE)
+
+        self.rods = [c for c in scene.constraints if isinstance(c, Rod)]
+        self.springs = [f for f in scene.forces if isinstance(f, Springs)]
+        count = sum(int(f.i.shape[0]) for f in self.springs)
+        self.zigzag = count <= ZIGZAG_MAX if zigzag is None else zigzag
+        self.spring_lines = LineCollection([], **_SPRING)
+        rods = sum(int(r.i.shape[0]) for r in self.rods)
+        # Thick rods, but not so thick that a cloth of them turns into a blot.
+        self.rod_lines = LineCollection(
+            [], **{**_ROD, "linewidth": 2.6 if rods <= 30 else 1.5}
+        )
+        ax.add_collection(self.spring_lines)
+        ax.add_collection(self.rod_lines)
+        self.trail_lines = LineCollection([], color=_PARTICLE, alpha=0.35, lw=1)
+        ax.add_collection(self.trail_lines)
+
+        mass = np.asarray(scene.mass)
+        self.fixed = ~np.isfinite(mass)
+        free = mass[~self.fixed]
+        base = max(8.0, 90.0 / np.sqrt(max(free.size, 1)))
+        ref = np.median(free) if free.size else 1.0
+        self.sizes = np.clip(base * free / ref, 4.0, 400.0)
+        self.free_dots = ax.scatter([], [], s=[], c=_PARTICLE, zorder=3)
+        self.fixed_dots = ax.scatter([], [], s=60, marker="s", c="k", zorder=3)
+        self.clock = ax.text(
+            0.03, 0.96, "", transform=ax.transAxes, va="top", fontsize=9
+        )
+
+    def _contour(self, phi, limits):
+        (x0, x1), (y0, y1) = limits
+        x, y = np.meshgrid(np.linspace(x0, x1, 240), np.linspace(y0, y1, 240))
+        grid = jnp.asarray(np.stack([x, y], -1))
+        values = np.asarray(jax.vmap(jax.vmap(phi))(grid))
+        self.ax.contour(
+            x, y, values, levels=[0.0], colors=_WIRE["color"], linewidths=1.2
+        )
+
+    def update(self, q, t=None, history=None):
+        """Move every artist to positions q, shape (n, d); history: earlier
+        positions for the trails, shape (k, n, d)."""
+        p = project(q, self.view)
+        segments = [np.stack([p[r.i], p[r.j]], axis=1) for r in self.rods]
+        self.rod_lines.set_segments(
+            np.concatenate(segments) if segments else np.zeros((0, 2, 2))
+        )
+        springs = []
+        for f in self.springs:
+            a, b = p[np.asarray(f.i)], p[np.asarray(f.j)]
+            springs.append(_zigzag(a, b) if self.zigzag else np.stack([a, b], 1))
+        self.spring_lines.set_segments(
+            [s for block in springs for s in block] if springs else []
+        )
+        self.free_dots.set_offsets(p[~self.fixed])
+        self.free_dots.set_sizes(self.sizes)
+        self.fixed_dots.set_offsets(
+            p[self.fixed] if self.fixed.any() else np.zeros((0, 2))
+        )
+        if history is not None and len(history) > 1:
+            h = project(history, self.view)[:, ~self.fixed]  # (k, n, 2)
+            self.trail_lines.set_segments(list(np.swapaxes(h, 0, 1)))
+        if t is not None:
+            self.clock.set_text(f"t = {t:.2f} s")
+        return [self.rod_lines, self.spring_lines, self.free_dots, self.fixed_dots]
+
+
+def _axes(ax, size):
+    if ax is not None:
+        return ax.figure, ax
+    fig, ax = _pyplot().subplots(figsize=size)
+    return fig, ax
+
+
+def draw(
+    scene: Scene,
+    state: State,
+    ax: Axes | None = None,
+    *,
+    view=None,
+    zigzag: bool | None = None,
+    t: float | None = None,
+    size=(4.0, 4.0),
+) -> Axes:
+    """Draw one state of `scene`: particles as dots of area proportional to mass
+    (immovable ones as black squares), rods thick, springs as zigzags (or thin lines
+    when there are more than ZIGZAG_MAX), pins as triangles, circular wires and 2D
+    OnSurface wires (the zero set of phi) in grey, penalty floors shaded.
+
+    state: a pj.State, q of shape (n, d). ax: an Axes to draw on (a new figure of
+    `size` inches otherwise). view: (azimuth, elevation) in degrees for d = 3.
+    zigzag: force springs drawn as zigzags (True) or lines (False).
+    t: a time to print in the corner. Returns the Axes.
+    """
+    scene.check_state(state)
+    _, ax = _axes(ax, size)
+    q = np.asarray(state.q)
+    painter = _Painter(
+        scene,
+        ax,
+        q.shape[-1],
+        view,
+        _limits(scene, project(q, view), view),
+        zigzag=zigzag,
+        trail=0,
+    )
+    painter.update(q, t)
+    return ax
+
+
+def _times(traj: Trajectory):
+    if not isinstance(traj, Trajectory):
+        raise TypeError(f"traj: expected a pj.Trajectory, got {type(traj).__name__}")
+    if traj.t.ndim != 1:
+        raise ValueError("traj: expected one trajectory, not a batch")
+    return traj.completed() if traj.status is not None else traj
+
+
+def energy(
+    scene: Scene, traj: Trajectory, ax: Axes | None = None, *, relative: bool = True
+) -> Axes:
+    """Plot the energy drift E(t) - E(0) of a trajectory (divided by |E(0)| when
+    `relative` and E(0) != 0). Undamped scenes should stay near zero; drag and
+    spring damping make it fall. Returns the Axes."""
+    traj = _times(traj)
+    _, ax = _axes(ax, (5.0, 3.0))
+    e = np.asarray(_energy(scene, traj))
+    scale = abs(e[0]) if relative and e[0] != 0 else 1.0
+    ax.plot(np.asarray(traj.t), (e - e[0]) / scale, color=_PARTICLE)
+    ax.set_xlabel("t")
+    ax.set_ylabel("(E - E0) / |E0|" if scale != 1.0 else "E - E0")
+    ax.axhline(0.0, color="#999999", lw=0.8)
+    ax.set_title("energy drift")
+    return ax
+
+
+def violation(scene: Scene, traj: Trajectory, ax: Axes | None = None) -> Axes:
+    """Plot max |C| and max |J v| over the rows of a trajectory, log scale (zeros,
+    say exact pins in float64, are left out of the log axis). Returns the Axes."""
+    traj = _times(traj)
+    _, ax = _axes(ax, (5.0, 3.0))
+    t = np.asarray(traj.t)
+    c, cdot = (np.asarray(x) for x in _violation(scene, traj))
+    for y, label in ((c, "max |C|"), (cdot, "max |J v|")):
+        ax.semilogy(t, np.where(y > 0, y, np.nan), label=label)
+    ax.set_xlabel("t")
+    ax.set_title("constraint violation")
+    ax.legend(loc="best", fontsize=8)
+    return ax
+
+
+def diagnostics(scene: Scene, traj: Trajectory) -> Figure:
+    """One figure with `energy` and `violation` side by side."""
+    fig, (left, right) = _pyplot().subplots(1, 2, figsize=(9.0, 3.2))
+    energy(scene, traj, left)
+    violation(scene, traj, right)
+    fig.tight_layout()
+    return fig
+
+
+def frame_indices(
+    t, fps: float = 25.0, speed: float = 1.0, max_frames: int | None = None
+) -> np.ndarray:
+    """The rows of a trajectory to show at `fps` frames per second of movie, when one
+    second of movie is `speed` seconds of simulated time.
+
+    t: saved times, shape (T,), increasing. Returns row indices, shape (F,): the
+    saved row nearest each frame's time, first and last rows included, no repeats.
+    With max_frames, the frame rate drops until F <= max_frames.
+    """
+    t = np.asarray(t, dtype=float)
+    if fps <= 0 or speed <= 0:
+        raise ValueError(f"fps and speed must be > 0, got fps={fps}, speed={speed}")
+    span = t[-1] - t[0]
+    count = int(np.floor(span * fps / speed + 1e-9)) + 1
+    if max_frames is not None:
+        count = max(2, min(count, int(max_frames)))
+    targets = t[0] + np.linspace(0.0, span, count) if count > 1 else t[:1]
+    rows = np.clip(np.searchsorted(t, targets), 1, len(t) - 1)
+    nearer_left = (targets - t[rows - 1]) < (t[rows] - targets)
+    rows = np.where(nearer_left, rows - 1, rows)
+    if len(t) == 1:
+        rows = np.zeros(1, dtype=int)
+    return np.unique(rows)
+
+
+def animate(
+    scene: Scene,
+    traj: Trajectory,
+    path: str | Path | None = None,
+    *,
+    fps: float = 25.0,
+    speed: float = 1.0,
+    max_frames: int | None = 400,
+    view=None,
+    trail: int = 0,
+    zigzag: bool | None = None,
+    size=(4.0, 4.0),
+    dpi: int = 80,
+):
+    """Animate a trajectory, `fps` frames per second of movie, one second of movie
+    showing `speed` seconds of simulated time (see `frame_indices`).
+
+    path: where to write; the suffix picks the format: ".gif" (Pillow), ".mp4"
+    (needs ffmpeg on the PATH) or ".html" (a self-contained JavaScript player).
+    path=None returns the HTML player for a notebook (an IPython HTML object when
+    IPython is there, else the HTML string).
+    trail: draw each particle's path over the last `trail` frames.
+    view, zigzag, size: as in `draw`. dpi: pixels per inch of the movie.
+    Returns the path written (a Path), or the HTML.
+    """
+    traj = _times(traj)
+    if len(traj) == 0:
+        raise ValueError("traj: the trajectory has no rows to animate")
+    suffix = None if path is None else Path(path).suffix.lower()
+    if suffix is not None and suffix not in FORMATS:
+        raise ValueError(
+            f"path: the suffix picks the format, one of {', '.join(FORMATS)}; "
+            f"got {str(path)!r}"
+        )
+    plt = _pyplot()
+    from matplotlib import animation
+
+    if suffix == ".mp4" and not animation.writers.is_available("ffmpeg"):
+        raise RuntimeError(
+            "path: writing .mp4 needs ffmpeg on the PATH, and it is not there; "
+            "write a .gif or .html instead"
+        )
+    rows = frame_indices(traj.t, fps, speed, max_frames)
+    t = np.asarray(traj.t)
+    q = np.asarray(traj.q)
+    fig, ax = plt.subplots(figsize=size, dpi=dpi)
+    fig.subplots_adjust(0.01, 0.01, 0.99, 0.99)
+    painter = _Painter(
+        scene,
+        ax,
+        q.shape[-1],
+        view,
+        _limits(scene, project(q, view), view),
+        zigzag=zigzag,
+        trail=trail,
+    )
+
+    def frame(k):
+        history = q[rows[max(0, k - trail) : k + 1]] if trail else None
+        return painter.update(q[rows[k]], t[rows[k]], history)
+
+    # The movie's own rate follows the frames actually kept.
+    rate = fps if len(rows) <= 1 else (len(rows) - 1) * speed / (t[-1] - t[0])
+    movie = animation.FuncAnimation(
+        fig, frame, frames=len(rows), interval=1000.0 / rate, blit=False
+    )
+    try:
+        if suffix is None or suffix == ".html":
+            html = movie.to_jshtml(fps=rate, default_mode="loop")
+            if suffix == ".html":
+                Path(path).write_text(html)
+                return Path(path)
+            try:
+                from IPython.display import HTML
+            except ImportError:
+                return html
+            return HTML(html)
+        writer = (
+            animation.PillowWriter(fps=rate)
+            if suffix == ".gif"
+            else animation.FFMpegWriter(fps=rate)
+        )
+        movie.save(str(path), writer=writer, dpi=dpi)
+        return Path(path)
+    finally:
+        plt.close(fig)
