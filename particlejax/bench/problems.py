@@ -250,7 +250,9 @@ def tight_reference(scene, state0, t1, rtol=1e-12):
     return np.asarray(traj.q)
 
 
-def chain8(t1=1.0, links=8) -> Problem:
+def chain8(t1=1.0, links=8, *, validate_long=True) -> Problem:
+    """validate_long: also check the 8-link reference against DOP853 in angle
+    coordinates (tens of seconds in scipy; --quick skips it)."""
     scene, s0 = pj.scenes.chain(links)
     ts = np.linspace(0.0, t1, GRID + 1)
     q_ref = tight_reference(scene, s0, t1)
@@ -258,9 +260,14 @@ def chain8(t1=1.0, links=8) -> Problem:
     scene2, s02 = pj.scenes.chain(2)
     two = tight_reference(scene2, s02, t1)
     two_ref = links_reference([1.0] * 2, [1.0] * 2, [np.pi / 2] * 2, 9.81, ts)
-    many_ref = links_reference(
-        [1.0] * links, [1.0] * links, [np.pi / 2] * links, 9.81, ts
-    )
+    validation = {"pj_dopri8_vs_angle_dop853_2_links_max_over_grid": _gap(two, two_ref)}
+    if validate_long:
+        many_ref = links_reference(
+            [1.0] * links, [1.0] * links, [np.pi / 2] * links, 9.81, ts
+        )
+        validation[f"pj_dopri8_vs_angle_dop853_{links}_links_max_over_grid"] = _gap(
+            q_ref, many_ref
+        )
     e0 = float(pj.energy(scene, s0))
     return Problem(
         "chain8",
@@ -273,12 +280,7 @@ def chain8(t1=1.0, links=8) -> Problem:
         np.full(ts.size, e0),
         False,
         "particlejax diffrax.Dopri8 + PIDController rtol = atol = 1e-12",
-        {
-            "pj_dopri8_vs_angle_dop853_2_links_max_over_grid": _gap(two, two_ref),
-            f"pj_dopri8_vs_angle_dop853_{links}_links_max_over_grid": _gap(
-                q_ref, many_ref
-            ),
-        },
+        validation,
     )
 
 

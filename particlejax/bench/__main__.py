@@ -1,0 +1,7 @@
+"""`python -m particlejax.bench`: see `particlejax.bench.main`."""
+
+import sys
+
+from . import main
+
+sys.exit(main())
