@@ -4,7 +4,7 @@ Point masses moved by forces and held by constraints enforced with Lagrange
 multipliers (Witkin and Baraff, "Physically Based Modeling"), integrated by diffrax.
 """
 
-from . import scenes
+from . import plot, scenes
 from .constraints import (
     Constraint,
     Implicit,
