@@ -56,11 +56,17 @@ def as_index(name: str, x, *, ndim: int | tuple[int, ...] = 1):
             dtype = np.dtype(np.int32)  # an empty list arrives as float
         else:
             raise TypeError(f"{name}: particle indices must be integers, got {dtype}")
+    raw = values(x) if not isinstance(x, jax.core.Tracer) else None
+    if raw is not None and raw.size:
+        # Checked before the cast to int32, which would wrap 2**32 round to 0.
+        if raw.min() < 0:
+            raise ValueError(f"{name}: particle indices must be >= 0, got {raw}")
+        if raw.max() > np.iinfo(np.int32).max:
+            raise ValueError(
+                f"{name}: particle index {raw.max()} is out of range (int32)"
+            )
     arr = jnp.asarray(x, dtype=jnp.int32)
     _check_ndim(name, arr, ndim)
-    a = values(arr)
-    if a is not None and a.size and a.min() < 0:
-        raise ValueError(f"{name}: particle indices must be >= 0, got {a}")
     return arr
 
 

@@ -133,6 +133,16 @@ class LocalConstraint(Constraint):
         _checks.check_range(f"{type(self).__name__}.i", self.particles(), n)
 
 
+def _check_points(name: str, points) -> None:
+    # The scene's dimension is checked when a state arrives; a point of any
+    # dimension but 2 or 3 can never fit one.
+    if points.shape[-1] not in (2, 3):
+        raise ValueError(
+            f"{name}: points must have 2 or 3 coordinates, got shape "
+            f"{tuple(points.shape)}"
+        )
+
+
 def _squared_residual(offset, length):
     # (|x|^2 - L^2) / (2 L): equal to |x| - L to first order, so |C| reads as a length,
     # yet smooth everywhere (no sqrt, hence no NaN where |x| = 0).
@@ -158,6 +168,7 @@ class Pin(LocalConstraint):
                 f"Pin.at: shape {tuple(at.shape)} does not match Pin.i's "
                 f"{self.i.shape[0]} particles"
             )
+        _check_points("Pin.at", at)
         self.at = at
 
     def particles(self):
@@ -248,6 +259,7 @@ class OnCircle(LocalConstraint):
                 f"OnCircle.center: shape {tuple(center.shape)} does not match "
                 f"OnCircle.i's {b} beads"
             )
+        _check_points("OnCircle.center", center)
         self.center = center
         self.radius = _checks.per_element(
             "OnCircle.radius", radius, (b,), "beads", positive=True

@@ -49,7 +49,12 @@ class Gravity(Force):
     g: Float[Array, " d"]
 
     def __init__(self, g=(0.0, -9.81)):
-        self.g = _checks.as_float("g", g, ndim=1)
+        self.g = _checks.as_float("Gravity.g", g, ndim=1)
+        if self.g.shape[0] not in (2, 3):
+            raise ValueError(
+                f"Gravity.g: expected an acceleration of 2 or 3 components, got "
+                f"shape {tuple(self.g.shape)}"
+            )
 
     def force(self, t, q, v, mass):
         return finite_mass(mass)[:, None] * self.g
@@ -74,7 +79,7 @@ class Drag(Force):
     kd: Float[Array, "*n"]
 
     def __init__(self, kd=0.1):
-        self.kd = _checks.as_float("kd", kd, ndim=(0, 1))
+        self.kd = _checks.as_float("Drag.kd", kd, ndim=(0, 1))
         _checks.check_nonnegative("Drag.kd", self.kd)
 
     def force(self, t, q, v, mass):

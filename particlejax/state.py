@@ -40,7 +40,9 @@ class State(eqx.Module):
                 f"q: the last axis is the dimension and must be 2 or 3, "
                 f"got shape {tuple(q.shape)}"
             )
-        dtype = jnp.result_type(q, v)
+        # numpy's promotion: q and v of two float widths meet at the wider, even
+        # under jax's strict promotion.
+        dtype = np.promote_types(q.dtype, v.dtype)
         self.q = q.astype(dtype)
         self.v = v.astype(dtype)
 
