@@ -62,12 +62,14 @@ METHODS = {
 
 
 def evaluations(method: Method, steps: int, counted: int | None = None) -> int:
-    """Vector-field evaluations of a run of `steps` steps (accepted and rejected):
-    steps * stages (+ 1 for FSAL), or the counted number for implicit solvers."""
-    if method.evals is None:
-        if counted is None:
-            raise ValueError(f"{method.name}: evaluations must be counted")
+    """Vector-field evaluations of a run of `steps` steps: the counted number when
+    given (adaptive and implicit runs are counted: a rejected step or a Newton
+    iteration changes the total), else steps * stages (+ 1 for FSAL), which is
+    exact at fixed steps (tests/test_bench.py checks it against the count)."""
+    if counted is not None:
         return int(counted)
+    if method.evals is None or method.adaptive:
+        raise ValueError(f"{method.name}: evaluations must be counted")
     return int(steps) * method.evals + int(method.fsal)
 
 

@@ -64,7 +64,7 @@ def run_one(problem: Problem, method, *, dt, tol=None, repeats=3, compile_s=None
     (q, v, steps, ok), first, median = timed(fn, repeats)
     steps, ok = int(steps), bool(ok)
     counted = None
-    if method.evals is None:
+    if method.evals is None or method.adaptive:
         counted = count_evaluations(*args, dt=dt, tol=tol)
     record = {
         "problem": problem.name,
