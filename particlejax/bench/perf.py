@@ -18,11 +18,10 @@ import particlejax as pj
 from .numpy_chain import time_per_step
 
 
-def bar(*, links=8, dt=1e-3, t1=1.0, repeats=5, numpy_steps=1000, log=print) -> dict:
-    scene, s0 = pj.scenes.chain(links)
+def _timed_simulate(scene, s0, t1, dt, repeats):
+    """(trajectory, first-call seconds, median seconds of later calls)."""
     steps = round(t1 / dt)
     call = lambda: pj.simulate(scene, s0, t1, dt, save_every=steps)
-
     start = time.perf_counter()
     traj = jax.block_until_ready(call())
     first = time.perf_counter() - start
@@ -31,7 +30,24 @@ def bar(*, links=8, dt=1e-3, t1=1.0, repeats=5, numpy_steps=1000, log=print) -> 
         start = time.perf_counter()
         traj = jax.block_until_ready(call())
         times.append(time.perf_counter() - start)
-    run = float(np.median(times))
+    return traj, first, float(np.median(times))
+
+
+def bar(
+    *,
+    links=8,
+    dt=1e-3,
+    t1=1.0,
+    repeats=5,
+    numpy_steps=1000,
+    marginal=False,
+    log=print,
+) -> dict:
+    """marginal: also time a 5x longer run; (T(5 t1) - T(t1)) / (4 t1 / dt) is the
+    cost of a step without the fixed per-call cost (argument checks, dispatch)."""
+    scene, s0 = pj.scenes.chain(links)
+    steps = round(t1 / dt)
+    traj, first, run = _timed_simulate(scene, s0, t1, dt, repeats)
 
     np_step, q_np = time_per_step(
         links,
@@ -59,6 +75,14 @@ def bar(*, links=8, dt=1e-3, t1=1.0, repeats=5, numpy_steps=1000, log=print) -> 
         "numpy_vs_pj_final_q_gap": gap,
         "devices": [str(d) for d in jax.devices()],
     }
+    if marginal:
+        _, _, long = _timed_simulate(scene, s0, 5 * t1, dt, repeats)
+        out["marginal_us_per_step"] = 1e6 * (long - run) / (4 * steps)
+        out["per_call_overhead_ms"] = 1e3 * (run - (long - run) / 4)
+        log(
+            f"  marginal {out['marginal_us_per_step']:.1f} us/step, per-call "
+            f"overhead {out['per_call_overhead_ms']:.2f} ms"
+        )
     log(
         f"  chain({links}) float64 RK4 dt {dt:g}: {out['us_per_step']:.1f} us/step "
         f"(compile {out['compile_s']:.2f} s); NumPy {out['numpy_us_per_step']:.1f} "

@@ -116,6 +116,8 @@ def sweep(problem: Problem, method, *, quick: bool, repeats: int, log=print):
         )
         if not r["ok"] and method.adaptive:
             break  # tighter tolerances will not finish either
+        if r["ok"] and r["error"] < 1e-12:
+            break  # at round-off: smaller steps or tolerances only cost more
     return records
 
 
