@@ -178,8 +178,9 @@ class CG(MultiplierSolver):
     iteration. Reverse mode goes through lineax's implicit differentiation, not
     through the iterations.
 
-    rtol, atol: stopping tolerances; None means eps**0.75 of the dtype
-    (about 2e-12 in float64, 6e-6 in float32).
+    rtol, atol: stopping tolerances, each relative to the largest entry of the
+    right-hand side; None means eps**0.75 of the dtype (about 2e-12 in float64,
+    6e-6 in float32).
     max_steps: iteration cap per solve; None means 10 m. Reaching it does not
     raise: `Info.converged` (see `pj.solve_info`) reports it.
     """
@@ -212,38 +213,36 @@ class CG(MultiplierSolver):
         )
         tol = float(jnp.finfo(b.dtype).eps) ** 0.75
         rtol = tol if self.rtol is None else self.rtol
-        # lineax tests every row against atol + rtol |b_i|: an atol on the scale of
-        # the largest row keeps rows with b_i = 0 from demanding the impossible.
-        atol = (
-            jax.lax.stop_gradient(rtol * jnp.max(jnp.abs(b), initial=0.0))
-            if self.atol is None
-            else self.atol
-        )
+        atol = rtol if self.atol is None else self.atol
         solver = lx.CG(rtol=rtol, atol=atol, max_steps=self.max_steps)
-        options = {
-            # The preconditioner shapes the iterations, not the answer: no gradient.
-            "preconditioner": lx.TaggedLinearOperator(
-                lx.DiagonalLinearOperator(jax.lax.stop_gradient(1 / ((1 + eps) * D))),
-                lx.positive_semidefinite_tag,
-            )
-        }
-        if lam0 is not None:
-            options["y0"] = jax.lax.stop_gradient(lam0)
-        # throw=False: a singular system with b outside the range of A (a taut row
-        # of rods under a transverse load) cannot meet the tolerance, yet its
-        # iterate gives the least-squares accelerations; Info says so instead.
-        first = lx.linear_solve(op, b, solver, options=options, throw=False)
-        options = {"preconditioner": options["preconditioner"]}
-        correction = eps * D * first.value
-        solver = eqx.tree_at(
-            lambda s: s.atol, solver, rtol * jnp.max(jnp.abs(correction))
+        preconditioner = lx.TaggedLinearOperator(
+            # It shapes the iterations, not the answer: no gradient through it.
+            lx.DiagonalLinearOperator(jax.lax.stop_gradient(1 / ((1 + eps) * D))),
+            lx.positive_semidefinite_tag,
         )
-        refine = lx.linear_solve(op, correction, solver, options=options, throw=False)
+
+        def solve(r, y0=None):
+            # lineax tests every row against atol + rtol |r_i|; solving for r / max|r|
+            # makes atol relative to the largest row, so rows with r_i = 0 do not
+            # demand the impossible (and the solver's fields stay constants).
+            scale = jnp.max(jnp.abs(r), initial=0.0)
+            scale = jnp.where(scale > 0, scale, 1.0)
+            options = {"preconditioner": preconditioner}
+            if y0 is not None:
+                options["y0"] = jax.lax.stop_gradient(y0 / scale)
+            # throw=False: a singular system with b outside the range of A (a taut
+            # row of rods under a transverse load) cannot meet the tolerance, yet
+            # its iterate gives the least-squares accelerations; Info says so.
+            sol = lx.linear_solve(op, r / scale, solver, options=options, throw=False)
+            return sol.value * scale, sol
+
+        x1, first = solve(b, lam0)
+        dx, refine = solve(eps * D * x1)
         steps = first.stats["num_steps"] + refine.stats["num_steps"]
         ok = (first.result == lx.RESULTS.successful) & (
             refine.result == lx.RESULTS.successful
         )
-        return first.value + refine.value, Info(steps, ok)
+        return x1 + dx, Info(steps, ok)
 
 
 class Baumgarte(eqx.Module):
