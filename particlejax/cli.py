@@ -202,8 +202,11 @@ def _delegate(command: str, argv: list[str]) -> int:
             file=sys.stderr,
         )
         return 2
-    code = main(argv)
-    return 0 if code is None else int(code)
+    try:
+        code = main(argv)
+    except SystemExit as e:  # its own argparse: --help, or bad arguments (2)
+        code = e.code
+    return 0 if code is None else code if isinstance(code, int) else 2
 
 
 def _check_out(args) -> Path | None:

@@ -458,39 +458,54 @@ def jelly(
 
 
 def nbody(
-    n: int = 5,
+    n: int = 6,
     *,
     G: float = 1.0,
-    mass: float = 1.0,
+    mass: float = 0.02,
+    central: float = 1.0,
     radius: float = 1.0,
     softening: float = 0.05,
+    jitter: float = 0.05,
     seed: int = 0,
     d: int = 2,
 ):
-    """A small gravitating cluster: n bodies of `mass` scattered in a disk (d = 2) or
-    ball (d = 3) of `radius`, each moving on a near-circular orbit about the centre
-    of mass of what lies inside its radius, with a little random velocity, in the
-    centre-of-mass frame (total momentum zero). softening: NBodyGravity's.
-    Returns (scene, state0), q and v of shape (n, d)."""
+    """A small gravitating cluster: a body of mass `central` at the centre and n - 1
+    bodies of `mass` scattered in a disk (d = 2) or ball (d = 3) of `radius`, each
+    started on a near-circular orbit about what lies inside its radius, plus a
+    random velocity of `jitter` times that speed; in the centre-of-mass frame.
+
+    central = 0 makes it an equal-mass cluster of n bodies of `mass` (which, like
+    any small cluster, in time binds a pair and flings others out).
+    softening: NBodyGravity's. seed: the random layout.
+    Returns (scene, state0), q and v of shape (n, d).
+    """
     n = _check_count("n", n, 2)
     if d not in (2, 3):
         raise ValueError(f"d: the dimension must be 2 or 3, got {d!r}")
+    if not (np.isfinite(central) and central >= 0):
+        raise ValueError(f"central: must be a finite mass >= 0, got {central!r}")
     rng = np.random.default_rng(seed)
+    m = np.full(n, _check_positive("mass", mass))
     direction = rng.normal(size=(n, d))
     direction /= np.linalg.norm(direction, axis=1, keepdims=True)
     r = _check_positive("radius", radius) * rng.uniform(0.2, 1.0, size=n) ** (1 / d)
+    if central > 0:
+        m[0], r[0] = central, 0.0
     q = direction * r[:, None]
-    q -= q.mean(axis=0)
-    dist = np.linalg.norm(q, axis=1)
-    inside = (dist[None, :] < dist[:, None]).sum(axis=1) + 0.5  # half of its own
-    m = _check_positive("mass", mass)
-    speed = np.sqrt(G * m * inside / np.maximum(dist, softening))
+    # The mass inside each body's radius, and its own (exact for two bodies: the
+    # relative orbit feels G (m1 + m2)), holds it on its orbit.
+    inside = (m[None, :] * (r[None, :] < r[:, None])).sum(axis=1) + m
+    far = r > 0  # the central body has no orbit
+    speed = np.where(far, np.sqrt(G * inside / np.where(far, r, 1.0)), 0.0)
     if d == 2:
         tangent = np.stack([-q[:, 1], q[:, 0]], -1)
     else:
         tangent = np.cross(np.array([0.0, 0.0, 1.0]), q)
     tangent /= np.maximum(np.linalg.norm(tangent, axis=1, keepdims=True), 1e-12)
-    v = tangent * speed[:, None] + 0.1 * rng.normal(size=(n, d)) * speed.mean()
-    v -= v.mean(axis=0)
-    scene = Scene(jnp.full(n, m), [NBodyGravity(G, softening)])
+    v = tangent * speed[:, None]
+    v += jitter * rng.normal(size=(n, d)) * speed[:, None]
+    # The centre-of-mass frame: no drift of the whole cluster.
+    q -= (m[:, None] * q).sum(axis=0) / m.sum()
+    v -= (m[:, None] * v).sum(axis=0) / m.sum()
+    scene = Scene(jnp.asarray(m), [NBodyGravity(G, softening)])
     return scene, State(jnp.asarray(q), jnp.asarray(v))

@@ -250,14 +250,24 @@ def test_nbody_conserves_momentum_angular_momentum_and_energy():
     scene, s0 = scenes.nbody(4, seed=1)
     traj = run(scene, s0, 1.0)
     q, v = np.asarray(traj.q), np.asarray(traj.v)
-    np.testing.assert_allclose(v.sum(axis=1), 0, atol=1e-10)
-    L = np.sum(q[..., 0] * v[..., 1] - q[..., 1] * v[..., 0], axis=1)
+    m = np.asarray(scene.mass)[None, :, None]
+    np.testing.assert_allclose((m * v).sum(axis=1), 0, atol=1e-10)
+    mv = m * v
+    L = np.sum(q[..., 0] * mv[..., 1] - q[..., 1] * mv[..., 0], axis=1)
     np.testing.assert_allclose(L, L[0], atol=1e-9)
     assert drift(scene, traj) < 1e-5
     assert np.abs(q - q[:1]).max() > 0.1  # they moved
 
 
+def test_nbody_of_two_is_a_circular_orbit():
+    scene, s0 = scenes.nbody(2, mass=0.1, jitter=0.0, softening=0.0, seed=3)
+    traj = run(scene, s0, 2.0)
+    gap = np.linalg.norm(np.asarray(traj.q[:, 1] - traj.q[:, 0]), axis=-1)
+    np.testing.assert_allclose(gap, gap[0], rtol=1e-8)
+
+
 def test_nbody_in_3d():
-    scene, s0 = scenes.nbody(3, d=3)
+    scene, s0 = scenes.nbody(3, d=3, central=0.0, mass=1.0)
     assert s0.q.shape == (3, 3)
     np.testing.assert_allclose(s0.v.sum(axis=0), 0, atol=1e-12)
+    np.testing.assert_allclose(s0.q.sum(axis=0), 0, atol=1e-12)
