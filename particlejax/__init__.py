@@ -25,7 +25,7 @@ from .dynamics import (
 from .forces import Drag, Force, Gravity, NBodyGravity, Potential, Springs
 from .integrate import RK4, SimulationError, simulate
 from .io import load, save, simulate_to_file
-from .multipliers import CG, Baumgarte, Dense, MultiplierSolver
+from .multipliers import CG, Auto, Baumgarte, Dense, MultiplierSolver, Tridiagonal
 from .scene import Scene
 from .state import State, Status, Trajectory
 
@@ -33,6 +33,8 @@ __version__ = "0.1.0"
 
 __all__ = [
     "CG",
+    "Auto",
+    "Tridiagonal",
     "RK4",
     "Baumgarte",
     "Constraint",
@@ -64,6 +66,7 @@ __all__ = [
     "potential_energy",
     "project",
     "save",
+    "plot",
     "scenes",
     "simulate",
     "simulate_to_file",

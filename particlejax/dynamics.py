@@ -35,23 +35,28 @@ def _solve(scene: Scene, t, state: State):
     return Q, jac.rmv(lam), info
 
 
-@eqx.filter_jit
-def constraint_force(scene: Scene, t, state: State) -> Float[Array, "n d"]:
-    """Qc = J^T lam, shape (n, d): what the constraints add to the forces."""
-    return _solve(scene, t, state)[1]
-
-
-@eqx.filter_jit
-def acceleration(scene: Scene, t, state: State) -> Float[Array, "n d"]:
-    """dv/dt = W (Q + Qc), shape (n, d); zero for immovable particles."""
+def _acceleration(scene: Scene, t, state: State):
     Q, Qc, _ = _solve(scene, t, state)
     return scene.inverse_mass[:, None] * (Q + Qc)
 
 
-@eqx.filter_jit
+_jit_solve = eqx.filter_jit(_solve)
+_jit_acceleration = eqx.filter_jit(_acceleration)
+
+
+def constraint_force(scene: Scene, t, state: State) -> Float[Array, "n d"]:
+    """Qc = J^T lam, shape (n, d): what the constraints add to the forces."""
+    return _jit_solve(scene.resolved(state.d), t, state)[1]
+
+
+def acceleration(scene: Scene, t, state: State) -> Float[Array, "n d"]:
+    """dv/dt = W (Q + Qc), shape (n, d); zero for immovable particles."""
+    return _jit_acceleration(scene.resolved(state.d), t, state)
+
+
 def solve_info(scene: Scene, t, state: State) -> Info:
     """The multiplier solve's report (e.g. CG iterations) at one state."""
-    return _solve(scene, t, state)[2]
+    return _jit_solve(scene.resolved(state.d), t, state)[2]
 
 
 class VectorField(eqx.Module):
@@ -64,9 +69,12 @@ class VectorField(eqx.Module):
     scene: Scene
 
     def __call__(self, t, y: State, args=None) -> State:
-        return State(y.v, acceleration(self.scene, t, y))
+        return State(y.v, _acceleration(self.scene, t, y))
 
 
-def vector_field(scene: Scene) -> VectorField:
-    """The ODE of `scene` as a diffrax vector field over `pj.State`."""
-    return VectorField(scene)
+def vector_field(scene: Scene, d: int | None = None) -> VectorField:
+    """The ODE of `scene` as a diffrax vector field over `pj.State`.
+
+    d: the dimension, to let `pj.Auto()` pick its solver now (else by size alone).
+    """
+    return VectorField(scene if d is None else scene.resolved(d))

@@ -284,6 +284,7 @@ def simulate(
     if not isinstance(scene, Scene):
         raise TypeError(f"scene: expected a pj.Scene, got {type(scene).__name__}")
     scene.check_state(state0)
+    scene = scene.resolved(state0.d)
     t0 = _number("t0", t0, positive=False)
     t1 = _number("t1", t1)
     dt = _number("dt", dt)

@@ -37,7 +37,7 @@ import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 from . import _checks
-from .constraints import Rows
+from .constraints import LocalConstraint, Rows
 
 
 class Jacobian(eqx.Module):
@@ -111,6 +111,30 @@ class Jacobian(eqx.Module):
         )
 
 
+def _coupling(w, index_a, G_a, index_b, G_b):
+    """A[a, b] = sum over shared particles p of w_p G_a[p] . G_b[p], row by row.
+
+    index_*: shape (r, k_*); G_*: shape (r, k_*, d). Returns shape (r,).
+    """
+    same = index_a[:, :, None] == index_b[:, None, :]  # (r, k_a, k_b)
+    dots = jnp.einsum("rad,rbd->rab", G_a, G_b)
+    return jnp.sum(jnp.where(same, w[index_a][:, :, None] * dots, 0.0), axis=(1, 2))
+
+
+def superdiagonal(jac: Jacobian, w) -> Float[Array, " m-1"]:
+    """A[a, a + 1] of A = J W J^T, shape (m - 1,), in O(m k^2)."""
+    parts = []
+    previous = None
+    for r in jac.rows:
+        if previous is not None:  # the pair across two blocks
+            parts.append(
+                _coupling(w, previous.index[-1:], previous.G[-1:], r.index[:1], r.G[:1])
+            )
+        parts.append(_coupling(w, r.index[:-1], r.G[:-1], r.index[1:], r.G[1:]))
+        previous = r
+    return jnp.concatenate(parts)
+
+
 def linearize(constraints, q, v) -> Jacobian:
     """Linearise every constraint block at (q, v)."""
     return Jacobian(tuple(c.linearize(q, v) for c in constraints), q.shape[0])
@@ -170,6 +194,92 @@ class Dense(MultiplierSolver):
         y1 = solve(s * b)
         y = y1 + solve(eps * y1)
         return s * y, Info(jnp.array(0), jnp.array(True))
+
+
+class Tridiagonal(MultiplierSolver):
+    """O(m) direct solve (lineax's tridiagonal LAPACK solve) for scenes whose rows
+    couple only to their neighbours: every movable particle is touched by at most
+    two rows, and those consecutive. A chain of rods listed in order is one; so is
+    any rope. `Scene` refuses it for other topologies (see `tridiagonal_ok`).
+    """
+
+    def solve(self, jac, w, b, lam0=None):
+        s = 1 / jnp.sqrt(_scale(jac, w))
+        eps = _regularisation(b.dtype)
+        diag = jac.diagonal(w) * s * s + eps
+        off = superdiagonal(jac, w) * s[:-1] * s[1:]
+        op = lx.TridiagonalLinearOperator(diag, off, off)
+        solver = lx.Tridiagonal()
+        state = solver.init(op, {})
+        solve = lambda r: lx.linear_solve(op, r, solver, state=state, throw=False).value
+        y1 = solve(s * b)
+        y = y1 + solve(eps * y1)
+        return s * y, Info(jnp.array(0), jnp.array(True))
+
+
+def rows_by_particle(constraints, n: int, d: int):
+    """(row, particle) pairs of every constraint row, as NumPy arrays, or None if an
+    index array is traced. The general path (`Implicit`) touches every particle."""
+    rows, particles, start = [], [], 0
+    for block in constraints:
+        m = block.size(n, d)
+        if isinstance(block, LocalConstraint):
+            index = _checks.values(block.particles())
+            if index is None:
+                return None
+            index = np.repeat(index, m // max(len(index), 1), axis=0)
+        else:
+            index = np.broadcast_to(np.arange(n), (m, n))
+        r = np.broadcast_to(start + np.arange(m)[:, None], index.shape)
+        rows.append(r.ravel())
+        particles.append(index.ravel())
+        start += m
+    if not rows:
+        return np.zeros(0, int), np.zeros(0, int)
+    return np.concatenate(rows), np.concatenate(particles)
+
+
+def tridiagonal_ok(constraints, mass, d: int) -> bool:
+    """Whether J W J^T is tridiagonal: each movable particle's rows are at most two,
+    and consecutive. False when it cannot be told (traced indices)."""
+    mass = _checks.values(mass)
+    pairs = None if mass is None else rows_by_particle(constraints, len(mass), d)
+    if pairs is None:
+        return False
+    rows, particles = pairs
+    movable = np.isfinite(mass)[particles]
+    rows, particles = rows[movable], particles[movable]
+    if rows.size == 0:
+        return True
+    lo = np.full(len(mass), np.iinfo(np.int64).max)
+    hi = np.full(len(mass), -1)
+    np.minimum.at(lo, particles, rows)
+    np.maximum.at(hi, particles, rows)
+    touched = hi >= 0
+    count = np.bincount(particles, minlength=len(mass))
+    return bool(np.all((hi - lo)[touched] <= 1) and np.all(count[touched] <= 2))
+
+
+class Auto(MultiplierSolver):
+    """Picks a solver by the scene's structure and size: `Tridiagonal` when the
+    rows form a chain, `Dense` for up to `dense_max` rows, `CG` beyond.
+
+    The choice is made once, when a rollout or an acceleration first meets the
+    scene (`resolve`); traced indices fall back to the size rule.
+    """
+
+    dense_max: int = eqx.field(static=True, default=256)
+
+    def choose(self, constraints, mass, n: int, d: int) -> MultiplierSolver:
+        if tridiagonal_ok(constraints, mass, d):
+            return Tridiagonal()
+        m = sum(block.size(n, d) for block in constraints)
+        return Dense() if m <= self.dense_max else CG()
+
+    def solve(self, jac, w, b, lam0=None):
+        # Reached only under a trace that could not resolve the structure.
+        solver = Dense() if jac.m <= self.dense_max else CG()
+        return solver.solve(jac, w, b, lam0)
 
 
 class CG(MultiplierSolver):

@@ -12,7 +12,7 @@ from . import _checks
 from ._util import inverse_mass
 from .constraints import Constraint, OnSurface, Pin
 from .forces import Force
-from .multipliers import Baumgarte, Dense, MultiplierSolver
+from .multipliers import Auto, Baumgarte, MultiplierSolver, Tridiagonal, tridiagonal_ok
 from .state import State
 
 
@@ -38,7 +38,9 @@ class Scene(eqx.Module):
     forces: a sequence of `Force` blocks; their sum is Q.
     constraints: a sequence of `Constraint` blocks; stacked, they are C(q) = 0.
     feedback: Baumgarte gains that pull drift back to C = 0.
-    solver: how the multiplier system is solved, `pj.Dense()` or `pj.CG()`.
+    solver: how the multiplier system is solved: `pj.Auto()` (the default: the
+    tridiagonal solve for chains, Dense for small systems, CG for large ones),
+    `pj.Dense()`, `pj.CG()` or `pj.Tridiagonal()`.
 
     The dimension d is the state's own (2 or 3); `check(d)` validates the blocks
     against it and runs whenever a state first meets the scene.
@@ -63,7 +65,7 @@ class Scene(eqx.Module):
         self.forces = _blocks("forces", forces, Force)
         self.constraints = _blocks("constraints", constraints, Constraint)
         self.feedback = Baumgarte() if feedback is None else feedback
-        self.solver = Dense() if solver is None else solver
+        self.solver = Auto() if solver is None else solver
         if not isinstance(self.feedback, Baumgarte):
             raise TypeError(f"feedback: expected pj.Baumgarte, got {self.feedback!r}")
         if not isinstance(self.solver, MultiplierSolver):
@@ -89,6 +91,21 @@ class Scene(eqx.Module):
         """Validate every block against n particles in d dimensions (ValueError)."""
         for block in self.forces + self.constraints:
             block.check(self.n, d)
+        if isinstance(self.solver, Tridiagonal) and not tridiagonal_ok(
+            self.constraints, self.mass, d
+        ):
+            raise ValueError(
+                "solver: pj.Tridiagonal() needs rows that couple only to their "
+                "neighbours (a chain of rods listed in order); use pj.Auto(), "
+                "pj.Dense() or pj.CG()"
+            )
+
+    def resolved(self, d: int) -> Scene:
+        """This scene with `Auto` replaced by the solver it picks for dimension d."""
+        if not isinstance(self.solver, Auto):
+            return self
+        solver = self.solver.choose(self.constraints, self.mass, self.n, d)
+        return eqx.tree_at(lambda s: s.solver, self, solver)
 
     def check_state(self, state: State) -> None:
         """Shapes of `state` must fit the scene: q, v of shape (n, d), d = 2 or 3."""

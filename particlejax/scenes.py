@@ -21,7 +21,7 @@ from jaxtyping import Array, Float
 from .constraints import OnCircle, OnSurface, Pin, Rod
 from .diagnostics import project
 from .forces import Drag, Gravity, NBodyGravity, Potential, Springs
-from .multipliers import Dense, MultiplierSolver
+from .multipliers import MultiplierSolver
 from .scene import Scene
 from .state import State
 
@@ -77,7 +77,7 @@ def chain(
     q = length * jnp.arange(n + 1, dtype=float)[:, None] * direction
     masses = jnp.concatenate([jnp.array([jnp.inf]), jnp.full(n, float(mass))])
     rods = Rod(jnp.arange(n), jnp.arange(1, n + 1), length)
-    scene = Scene(masses, [Gravity([0.0, -g])], [rods], solver=solver or Dense())
+    scene = Scene(masses, [Gravity([0.0, -g])], [rods], solver=solver)
     return scene, State(q)
 
 
@@ -190,7 +190,7 @@ def cloth(
     pins cannot sag at all (the rods' Jacobian rows turn parallel and the
     multiplier system singular), so rods need bend > 0.
     mass: the total mass, shared equally. drag: a viscous Drag coefficient (0: none).
-    solver: the multiplier solve, pj.Dense() by default (pj.CG() for big cloths).
+    solver: the multiplier solve; default pj.Auto() (CG for big cloths).
     Returns (scene, state0), q of shape (rows * cols, 3).
     """
     rows = _check_count("rows", rows, 2)
@@ -228,7 +228,7 @@ def cloth(
     else:
         i, j = grid_edges(rows, cols, diagonals=True)
         forces.append(Springs(i, j, np.linalg.norm(q[i] - q[j], axis=-1), ks, kd))
-    scene = Scene(masses, forces, constraints, solver=solver or Dense())
+    scene = Scene(masses, forces, constraints, solver=solver)
     return scene, State(jnp.asarray(q))
 
 

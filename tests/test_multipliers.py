@@ -145,3 +145,50 @@ def test_no_constraints_means_no_solve():
         and "while" not in text
         and "triangular_solve" not in text
     )
+
+
+def test_tridiagonal_solve_matches_dense_on_a_chain_and_auto_picks_it():
+    scene, state0 = pj.scenes.chain(12)
+    assert isinstance(scene.resolved(2).solver, pj.Tridiagonal)
+    rng = np.random.default_rng(4)
+    state = pj.project(
+        scene, pj.State(state0.q, jnp.asarray(rng.normal(size=state0.q.shape)))
+    )
+    a_tri = pj.acceleration(eqx_replace_solver(scene, pj.Tridiagonal()), 0.0, state)
+    a_dense = pj.acceleration(eqx_replace_solver(scene, pj.Dense()), 0.0, state)
+    assert float(jnp.abs(a_dense).max()) > 1.0
+    np.testing.assert_allclose(a_tri, a_dense, atol=1e-10)
+
+
+def test_tridiagonal_is_refused_where_rows_couple_beyond_neighbours():
+    scene, q = cloth(3, 3, pj.Tridiagonal())
+    with pytest.raises(ValueError, match="Tridiagonal"):
+        pj.simulate(scene, pj.project(scene, pj.State(q)), 0.1, 1e-3)
+    assert isinstance(eqx_replace_solver(scene, pj.Auto()).resolved(2).solver, pj.Dense)
+
+
+@pytest.mark.parametrize(
+    "make",
+    [
+        lambda n: pj.scenes.chain(n, solver=pj.Dense()),
+        lambda n: pj.scenes.chain(n, solver=pj.CG()),
+        lambda n: pj.scenes.chain(n, solver=pj.Tridiagonal()),
+    ],
+    ids=["chain-Dense", "chain-CG", "chain-Tridiagonal"],
+)
+def test_one_step_compiles_to_the_same_program_at_any_size(make):
+    def equations(n):
+        scene, state0 = make(n)
+        step = lambda s: pj.vector_field(scene)(0.0, s)
+        return len(jax.make_jaxpr(step)(state0).jaxpr.eqns)
+
+    assert equations(10) == equations(10_000)
+
+
+def test_cloth_step_compiles_to_the_same_program_at_any_size():
+    def equations(n):
+        scene, q = cloth(n, n, pj.CG())
+        step = lambda s: pj.vector_field(scene)(0.0, s)
+        return len(jax.make_jaxpr(step)(pj.State(q)).jaxpr.eqns)
+
+    assert equations(4) == equations(100)
