@@ -22,6 +22,7 @@ from .dynamics import (
     solve_info,
     vector_field,
 )
+from .ensemble import ensemble
 from .forces import Drag, Force, Gravity, NBodyGravity, Potential, Springs
 from .integrate import RK4, SimulationError, simulate
 from .io import load, save, simulate_to_file
@@ -61,6 +62,7 @@ __all__ = [
     "applied_force",
     "constraint_force",
     "energy",
+    "ensemble",
     "kinetic_energy",
     "load",
     "potential_energy",

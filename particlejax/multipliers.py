@@ -239,13 +239,14 @@ def rows_by_particle(constraints, n: int, d: int):
     return np.concatenate(rows), np.concatenate(particles)
 
 
-def tridiagonal_ok(constraints, mass, d: int) -> bool:
+def tridiagonal_ok(constraints, mass, d: int) -> bool | None:
     """Whether J W J^T is tridiagonal: each movable particle's rows are at most two,
-    and consecutive. False when it cannot be told (traced indices)."""
-    mass = _checks.values(mass)
-    pairs = None if mass is None else rows_by_particle(constraints, len(mass), d)
+    and consecutive. None when it cannot be told (traced indices or masses)."""
+    with jax.ensure_compile_time_eval():  # a closed-over scene is still concrete
+        mass = _checks.values(mass)
+        pairs = None if mass is None else rows_by_particle(constraints, len(mass), d)
     if pairs is None:
-        return False
+        return None
     rows, particles = pairs
     movable = np.isfinite(mass)[particles]
     rows, particles = rows[movable], particles[movable]
@@ -271,7 +272,7 @@ class Auto(MultiplierSolver):
     dense_max: int = eqx.field(static=True, default=256)
 
     def choose(self, constraints, mass, n: int, d: int) -> MultiplierSolver:
-        if tridiagonal_ok(constraints, mass, d):
+        if tridiagonal_ok(constraints, mass, d) is True:
             return Tridiagonal()
         m = sum(block.size(n, d) for block in constraints)
         return Dense() if m <= self.dense_max else CG()

@@ -91,8 +91,8 @@ class Scene(eqx.Module):
         """Validate every block against n particles in d dimensions (ValueError)."""
         for block in self.forces + self.constraints:
             block.check(self.n, d)
-        if isinstance(self.solver, Tridiagonal) and not tridiagonal_ok(
-            self.constraints, self.mass, d
+        if isinstance(self.solver, Tridiagonal) and (
+            tridiagonal_ok(self.constraints, self.mass, d) is False
         ):
             raise ValueError(
                 "solver: pj.Tridiagonal() needs rows that couple only to their "

@@ -1,0 +1,119 @@
+"""Batches of rollouts: `jax.vmap` over initial states (and optionally over one
+scene parameter), sharded over every visible device with `jax.sharding`.
+
+The same code runs on one CPU, on several CPU devices
+(XLA_FLAGS=--xla_force_host_platform_device_count=N) or on several GPUs; across
+hosts, call `jax.distributed.initialize()` first and `jax.devices()` spans them.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+from .integrate import SimulationError, simulate
+from .scene import Scene
+from .state import OK, REASONS, State, Trajectory
+
+
+def _batch_size(states: State, values) -> int:
+    sizes = set()
+    if states.q.ndim == 3:
+        sizes.add(states.q.shape[0])
+    if values is not None:
+        sizes.update(leaf.shape[0] for leaf in jax.tree_util.tree_leaves(values))
+    if not sizes:
+        raise ValueError(
+            "states: expected a batch, q of shape (b, n, d), or a batch of `values`"
+        )
+    if len(sizes) > 1:
+        raise ValueError(f"states / values: batch sizes differ: {sorted(sizes)}")
+    return sizes.pop()
+
+
+def ensemble(
+    scene: Scene,
+    states: State,
+    t1: float,
+    dt: float,
+    *,
+    vary: Callable[[Scene], object] | None = None,
+    values=None,
+    devices=None,
+    throw: bool = True,
+    **simulate_options,
+) -> Trajectory:
+    """Run a batch of rollouts in one compiled program.
+
+    scene: the `pj.Scene` shared by the batch.
+    states: initial states with a leading batch axis, q and v of shape (b, n, d),
+    or one State of shape (n, d) shared by every member when `values` is given.
+    vary, values: an optional sweep of one scene parameter: `vary` selects it (as
+    for `eqx.tree_at`, e.g. `lambda s: s.forces[0].ks`) and `values` holds one
+    value per member, leading axis b.
+    devices: the devices to shard the batch over; default all of `jax.devices()`.
+    The batch is padded to a multiple of their number and the padding dropped.
+    throw: raise `SimulationError` naming the failed members; with throw=False
+    each member's `status` says how it ended.
+    simulate_options: as for `pj.simulate` (solver, save_every, ...).
+
+    Returns a `pj.Trajectory` whose every field has the leading batch axis b:
+    t (b, T), q and v (b, T, n, d).
+    """
+    if not isinstance(states, State):
+        raise TypeError(f"states: expected a pj.State, got {type(states).__name__}")
+    if (vary is None) != (values is None):
+        raise ValueError("vary and values: give both (a parameter sweep) or neither")
+    b = _batch_size(states, values)
+    d = states.q.shape[-1]
+    scene = scene.resolved(d)  # pick Auto's solver once, on the concrete scene
+    batched_states = states.q.ndim == 3
+    if values is not None:
+        values = jax.tree_util.tree_map(jnp.asarray, values)
+
+    devices = list(jax.devices() if devices is None else devices)
+    pad = -b % len(devices)
+
+    def padded(x):
+        return jnp.concatenate([x, jnp.repeat(x[-1:], pad, axis=0)]) if pad else x
+
+    if batched_states:
+        states = jax.tree_util.tree_map(padded, states)
+    if values is not None:
+        values = jax.tree_util.tree_map(padded, values)
+    mesh = Mesh(np.array(devices), ("batch",))
+    sharding = NamedSharding(mesh, PartitionSpec("batch"))
+    put = lambda tree: jax.tree_util.tree_map(
+        lambda x: jax.device_put(x, sharding), tree
+    )
+
+    def one(state, value):
+        member = scene if vary is None else eqx.tree_at(vary, scene, value)
+        return simulate(member, state, t1, dt, throw=False, **simulate_options)
+
+    run = jax.vmap(
+        one, in_axes=(0 if batched_states else None, None if values is None else 0)
+    )
+    traj = eqx.filter_jit(run)(
+        put(states) if batched_states else states,
+        None if values is None else put(values),
+    )
+    if pad:
+        traj = jax.tree_util.tree_map(lambda x: x[:b], traj)
+    if throw:
+        codes = np.asarray(traj.status.code)
+        failed = np.flatnonzero(codes != OK)
+        if failed.size:
+            k = int(failed[0])
+            raise SimulationError(
+                f"particlejax.ensemble: {failed.size} of {b} rollouts failed; the "
+                f"first, member {k}, at t = {float(traj.status.t[k]):.6g}: "
+                f"{REASONS[int(codes[k])]}. Pass throw=False to keep every "
+                "trajectory with its status."
+            )
+    return traj

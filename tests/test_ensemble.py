@@ -1,0 +1,97 @@
+"""Batched rollouts, and the same batch sharded over four (forced host) devices
+(float64)."""
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import particlejax as pj
+
+
+def chain_states(n_links, angles):
+    return pj.State(
+        jnp.stack([pj.scenes.chain(n_links, angle=float(a))[1].q for a in angles])
+    )
+
+
+def test_ensemble_equals_one_rollout_per_member():
+    scene, _ = pj.scenes.chain(4)
+    states = chain_states(4, np.linspace(0.3, 1.5, 5))
+    batch = pj.ensemble(scene, states, 0.3, 1e-3, save_every=100)
+    assert batch.q.shape == (5, 4, 5, 2) and batch.t.shape == (5, 4)
+    for k in (0, 4):
+        one = pj.simulate(scene, pj.State(states.q[k]), 0.3, 1e-3, save_every=100)
+        np.testing.assert_allclose(batch.q[k], one.q, atol=1e-13)
+
+
+def test_ensemble_sweeps_a_parameter_against_the_closed_form():
+    scene, state0 = pj.scenes.spring(stretch=0.1)
+    ks = jnp.array([10.0, 40.0, 90.0])
+    batch = pj.ensemble(
+        scene,
+        state0,
+        1.0,
+        1e-3,
+        vary=lambda s: s.forces[0].ks,
+        values=ks,
+        save_every=1000,
+    )
+    np.testing.assert_allclose(
+        batch.q[:, -1, 1, 0], 1 + 0.1 * np.cos(np.sqrt(ks)), atol=1e-10
+    )
+
+
+def test_ensemble_names_the_member_that_blew_up():
+    scene, state0 = pj.scenes.spring()
+    ks = jnp.array([10.0, 1e7])
+    with pytest.raises(pj.SimulationError, match="member 1"):
+        pj.ensemble(scene, state0, 20.0, 1e-2, vary=lambda s: s.forces[0].ks, values=ks)
+
+
+SHARDED = textwrap.dedent(
+    """
+    import json, sys
+    import jax, jax.numpy as jnp, numpy as np
+    jax.config.update("jax_enable_x64", True)
+    import particlejax as pj
+    scene, _ = pj.scenes.chain(3)
+    angles = np.linspace(0.2, 1.4, 6)  # 6 members on 4 devices: padded to 8
+    states = pj.State(jnp.stack([pj.scenes.chain(3, angle=float(a))[1].q for a in angles]))
+    sharded = pj.ensemble(scene, states, 0.2, 1e-3, save_every=50)
+    single = pj.ensemble(scene, states, 0.2, 1e-3, save_every=50, devices=jax.devices()[:1])
+    full = pj.ensemble(scene, pj.State(jnp.concatenate([states.q, states.q[:2]])), 0.2, 1e-3, save_every=50)
+    print(json.dumps({
+        "devices": len(jax.devices()),
+        "diff": float(np.max(np.abs(np.asarray(sharded.q) - np.asarray(single.q)))),
+        "output_devices": len(full.q.sharding.device_set),
+        "shape": list(sharded.q.shape),
+    }))
+    """
+)
+
+
+def test_sharded_ensemble_equals_single_device_and_lives_on_four_devices():
+    env = dict(
+        os.environ,
+        XLA_FLAGS="--xla_force_host_platform_device_count=4",
+        JAX_PLATFORMS="cpu",
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", SHARDED],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert out.returncode == 0, out.stderr[-3000:]
+    result = json.loads(out.stdout.strip().splitlines()[-1])
+    assert result["devices"] == 4
+    assert result["shape"] == [6, 5, 4, 2]
+    assert result["diff"] <= 1e-13
+    assert result["output_devices"] == 4
