@@ -41,7 +41,8 @@ def work_precision(records, problem: str, *, x: str = "wall_per_sim_s", ax=None)
 
     records: the work-precision records (dicts with problem, method, error and the
     cost column `x`: "wall_per_sim_s" (seconds of wall time per simulated second)
-    or "evaluations" (vector-field evaluations)). Runs that blew up are left out.
+    or "evaluations" (vector-field evaluations)). Runs that blew up, or ended with
+    an error above 1, are left out.
     """
     if ax is None:
         fig, (ax,) = _figure()
@@ -51,10 +52,16 @@ def work_precision(records, problem: str, *, x: str = "wall_per_sim_s", ax=None)
     methods = list(dict.fromkeys(r["method"] for r in rows))
     style = _style(methods)
     for m in methods:
+        # An error above 1 (a length scale of every problem) has no digit right:
+        # left off, so one wild run does not squash the chart.
         pts = sorted(
             (r[x], r["error"])
             for r in rows
-            if r["method"] == m and r["ok"] and _finite(r[x]) and _finite(r["error"])
+            if r["method"] == m
+            and r["ok"]
+            and _finite(r[x])
+            and _finite(r["error"])
+            and r["error"] <= 1.0
         )
         if not pts:
             continue
@@ -158,61 +165,42 @@ def spring_stability(rows, theory: dict | None = None):
 
 
 def springs_vs_rods(data: dict):
-    """Stiff springs against rods: RK4's largest stable dt, and the evaluations and
-    wall time to simulate 1 s at equal accuracy, against the springs' ks, with the
-    rod chain as a horizontal line. data: `stability.springs_vs_rods(...)`."""
-    fig, (a, b) = _figure(2, width=5.5)
+    """Stiff springs against rods, against the springs' ks, with the rod chain as a
+    horizontal line: RK4's largest stable dt, then the vector-field evaluations and
+    the wall time to simulate 1 s at equal accuracy (final error under the target
+    against each system's own tight reference). data: `stability.springs_vs_rods`.
+    """
+    fig, (a, b, c) = _figure(3, width=4.6)
     rows = data["rows"]
     rod = next(r for r in rows if r["ks"] is None)
     springs = [r for r in rows if r["ks"] is not None]
     ks = [r["ks"] for r in springs]
-    a.plot(
-        ks,
-        [r["rk4_largest_stable_dt"] for r in springs],
-        "o-",
-        label="springs, measured",
-    )
+    a.plot(ks, [r["rk4_largest_stable_dt"] for r in springs], "o-", label="springs")
     a.plot(ks, [r["theory_dt"] for r in springs], "k:", label="2 sqrt 2 / w_max")
-    a.axhline(rod["rk4_largest_stable_dt"], color="C3", label="rods (Rod constraints)")
-    a.set_xscale("log")
-    a.set_yscale("log")
-    a.set_xlabel("spring stiffness ks")
+    a.axhline(rod["rk4_largest_stable_dt"], color="C3", label="rods (pj.Rod)")
     a.set_ylabel("RK4 largest stable dt (s)")
-    a.set_title(f"{data['links']}-link chain: stability")
-    a.legend(fontsize=7)
-    a.grid(True, alpha=0.3)
+    a.set_title(f"{data['links']}-link chain: RK4 stability")
     costed = [r for r in springs if r["cost"]]
-    b.plot(
-        [r["ks"] for r in costed],
-        [r["cost"]["evaluations"] for r in costed],
-        "o-",
-        label="springs: evaluations",
-    )
-    if rod["cost"]:
-        b.axhline(rod["cost"]["evaluations"], color="C3", label="rods: evaluations")
-    b2 = b.twinx()
-    b2.plot(
-        [r["ks"] for r in costed],
-        [r["cost"]["wall_s"] for r in costed],
-        "s--",
-        color="C2",
-        label="springs: wall time",
-    )
-    if rod["cost"]:
-        b2.axhline(
-            rod["cost"]["wall_s"], color="C3", linestyle="--", label="rods: wall"
+    for ax, key, label in (
+        (b, "evaluations", "vector-field evaluations for 1 s"),
+        (c, "wall_s", "wall time for 1 s (s)"),
+    ):
+        ax.plot(
+            [r["ks"] for r in costed],
+            [r["cost"][key] for r in costed],
+            "o-",
+            label="springs",
         )
-    b.set_xscale("log")
-    b.set_yscale("log")
-    b2.set_yscale("log")
-    b.set_xlabel("spring stiffness ks")
-    b.set_ylabel("vector-field evaluations for 1 s")
-    b2.set_ylabel("wall time for 1 s (s)")
-    b.set_title(f"cost of 1 s at final error <= {data['target_error']:g} (RK4)")
-    lines = b.get_legend_handles_labels()
-    lines2 = b2.get_legend_handles_labels()
-    b.legend(lines[0] + lines2[0], lines[1] + lines2[1], fontsize=7, loc="upper left")
-    b.grid(True, alpha=0.3)
+        if rod["cost"]:
+            ax.axhline(rod["cost"][key], color="C3", label="rods (pj.Rod)")
+        ax.set_ylabel(label)
+        ax.set_title(f"cost at final error <= {data['target_error']:g} (RK4)")
+    for ax in (a, b, c):
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_xlabel("spring stiffness ks")
+        ax.grid(True, alpha=0.3)
+        ax.legend(fontsize=7)
     return fig
 
 

@@ -192,6 +192,7 @@ def main(argv: list[str] | None = None) -> int:
             t1=1.0,
             repeats=3 if quick else 7,
             numpy_steps=200 if quick else 1000,
+            marginal=not quick,
             log=log,
         )
 
