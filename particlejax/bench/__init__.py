@@ -29,7 +29,7 @@ import time
 
 SECTIONS = ("wp", "stability", "drift", "perf")
 QUICK_PROBLEMS = ("pendulum", "chain8")
-QUICK_METHODS = ("Euler", "Midpoint", "RK4", "Tsit5", "Tsit5+PID", "Dopri8+PID")
+QUICK_METHODS = ("Euler", "RK4", "Tsit5", "Tsit5+PID", "Dopri8+PID")
 
 
 def _parser():
@@ -173,7 +173,7 @@ def main(argv: list[str] | None = None) -> int:
         _csv(os.path.join(args.out, "spring_stability.csv"), spring)
         log("stability: stiff springs against rods")
         svr = stability.springs_vs_rods(
-            [1e2, 1e4, 1e6] if quick else [1e2, 1e3, 1e4, 1e5, 1e6, 1e7, 1e8], log=log
+            [1e4, 1e6] if quick else [1e2, 1e3, 1e4, 1e5, 1e6, 1e7, 1e8], log=log
         )
         results["springs_vs_rods"] = svr
         _csv(os.path.join(args.out, "springs_vs_rods.csv"), svr["rows"])

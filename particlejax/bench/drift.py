@@ -26,7 +26,8 @@ DTS = (1e-3, 1e-2)
 FULL_GAINS = [(0.0, 0.0), (0.0, 20.0), (100.0, 0.0)] + [
     (ks, 2 * math.sqrt(ks)) for ks in (1.0, 10.0, 100.0, 1e3, 1e4, 1e5, 1e6)
 ]
-QUICK_GAINS = [(0.0, 0.0), (100.0, 20.0), (1e4, 200.0)]
+# none, the old defaults, the chosen defaults
+QUICK_GAINS = [(0.0, 0.0), (100.0, 20.0), (1e3, 2 * math.sqrt(1e3))]
 
 
 def run_gains(ks, kd, *, t1, dt, links=8, saves=201):
