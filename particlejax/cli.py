@@ -142,9 +142,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     run.add_argument(
         "--multipliers",
-        choices=("dense", "cg"),
+        choices=("auto", "dense", "cg", "tridiagonal"),
         help="how the multiplier system is solved (default: cg for the cloth, "
-        "dense otherwise)",
+        "the scene's own, pj.Auto(), otherwise)",
     )
     run.add_argument("--rtol", type=_positive, default=1e-6, help="adaptive rtol")
     run.add_argument("--atol", type=_positive, default=1e-8, help="adaptive atol")
@@ -246,18 +246,18 @@ def _make_scene(name: str, params: dict, multipliers: str | None):
             f"particlejax run: error: {name} has no parameter {unknown[0]!r}; "
             f"its parameters: {accepted}"
         )
-    if multipliers is None:
-        multipliers = "cg" if name in CG_SCENES else "dense"
-    if "solver" in signature.parameters and "solver" not in params:
-        params = {**params, "solver": pj.CG() if multipliers == "cg" else pj.Dense()}
+    if multipliers is None and name in CG_SCENES:
+        multipliers = "cg"
+    make = {"auto": "Auto", "dense": "Dense", "cg": "CG", "tridiagonal": "Tridiagonal"}
     try:
         scene, state0 = factory(**params)
+        if multipliers is not None:
+            solver = getattr(pj, make[multipliers])()
+            scene = pj.Scene(
+                scene.mass, scene.forces, scene.constraints, scene.feedback, solver
+            )
     except (TypeError, ValueError) as e:
         raise UsageError(f"particlejax run: error: {name}: {e}") from None
-    if multipliers == "cg" and not isinstance(scene.solver, pj.CG):
-        scene = pj.Scene(
-            scene.mass, scene.forces, scene.constraints, scene.feedback, pj.CG()
-        )
     return scene, state0
 
 

@@ -69,6 +69,7 @@ def test_a_bad_argument_exits_2_without_a_traceback():
         (["run", "--out", "movie.avi"], "the suffix picks the format"),
         (["run", "--out", "/no/such/folder/m.gif"], "does not exist"),
         (["run", "pendulum", "--t1", "1", "--dt", "2"], "smaller than --t1"),
+        (["run", "tinkertoy", "--multipliers", "tridiagonal"], "Tridiagonal"),
         (["frobnicate"], "invalid choice: 'frobnicate'"),
         ([], "usage"),
     ],

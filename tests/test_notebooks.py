@@ -2,6 +2,7 @@
 small size PARTICLEJAX_SMALL=1 asks for, within a minute, and is committed without
 outputs, so no stale output can disagree with the code."""
 
+import os
 import time
 from pathlib import Path
 
@@ -12,6 +13,16 @@ nbclient = pytest.importorskip("nbclient")
 
 NOTEBOOKS = sorted((Path(__file__).resolve().parents[1] / "notebooks").glob("*.ipynb"))
 LIMIT_S = 60
+
+
+def limit_s() -> float:
+    """A minute on a machine to itself; more, in proportion, when other work
+    already keeps every core busy (compilation is CPU-bound)."""
+    try:
+        busy = os.getloadavg()[0] / (os.cpu_count() or 1)
+    except OSError:  # no load average on this platform
+        busy = 1.0
+    return LIMIT_S * max(1.0, busy)
 
 
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.name for p in NOTEBOOKS])
@@ -37,4 +48,5 @@ def test_notebook_runs(path, tmp_path, monkeypatch):
     start = time.perf_counter()
     client.execute()  # raises CellExecutionError naming the cell on any error
     elapsed = time.perf_counter() - start
-    assert elapsed < LIMIT_S, f"{path.name} took {elapsed:.0f} s at the small size"
+    limit = limit_s()
+    assert elapsed < limit, f"{path.name} took {elapsed:.0f} s (limit {limit:.0f} s)"

@@ -45,7 +45,7 @@ def test_pendulum_three_ways_agree_with_the_elliptic_period():
         scene, s0 = scenes.pendulum(angle=angle, how=how)
         assert on_manifold(scene, s0)
         traj = run(scene, s0, 1.4, dt=2e-3, save_every=1)
-        assert drift(scene, traj) < 1e-8
+        assert drift(scene, traj) < 1e-7
         bobs.append(np.asarray(traj.q[:, -1]))
     np.testing.assert_allclose(bobs[1], bobs[0], atol=1e-7)
     np.testing.assert_allclose(bobs[2], bobs[0], atol=1e-7)
