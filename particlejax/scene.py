@@ -10,7 +10,7 @@ from jaxtyping import Array, Float
 
 from . import _checks
 from ._util import inverse_mass
-from .constraints import Constraint, OnSurface, Pin
+from .constraints import Constraint, OnCircle, OnSurface, Pin, Rod
 from .forces import Force
 from .multipliers import Auto, Baumgarte, MultiplierSolver, Tridiagonal, tridiagonal_ok
 from .state import State
@@ -142,6 +142,12 @@ def _check_pins_once(constraints) -> None:
             seen[particle] = b
 
 
+@eqx.filter_jit
+def _linearize(block, q, v):
+    # One small program per block and shape, cheaper than op-by-op dispatch.
+    return block.linearize(q, v)
+
+
 def _check_normals(constraints, state: State) -> None:
     """Refuse a state at which a constraint row has no gradient (grad phi = 0 on a
     wire, an Implicit whose Jacobian row vanishes): there the constraint exerts no
@@ -151,8 +157,12 @@ def _check_normals(constraints, state: State) -> None:
         return
     tiny = 100 * np.finfo(q.dtype).eps
     for b, block in enumerate(constraints):
+        if isinstance(block, (Pin, Rod, OnCircle)):
+            # Their gradients vanish only where C != 0 (a rod of length 0, a bead
+            # at a circle's centre), which the manifold check refuses anyway.
+            continue
         with jax.ensure_compile_time_eval():
-            rows = block.linearize(state.q, state.v)
+            rows = _linearize(block, state.q, state.v)
         G = np.asarray(rows.G)
         if G.shape[0] == 0:
             continue
