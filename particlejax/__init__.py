@@ -23,6 +23,7 @@ from .dynamics import (
     vector_field,
 )
 from .ensemble import ensemble
+from .fit import fit
 from .forces import Drag, Force, Gravity, NBodyGravity, Potential, Springs
 from .integrate import RK4, SimulationError, simulate
 from .io import load, save, simulate_to_file
@@ -63,6 +64,7 @@ __all__ = [
     "constraint_force",
     "energy",
     "ensemble",
+    "fit",
     "kinetic_energy",
     "load",
     "potential_energy",

@@ -140,6 +140,28 @@ def test_gradients_match_central_differences_and_float32(solver):
         assert err <= 1e-3, f"{key}: float32 relative error {err:.2e}"
 
 
+@pytest.mark.xfail(
+    strict=True,
+    raises=jax.errors.TracerArrayConversionError,
+    reason="core bug: Scene.check_state's _check_normals calls np.asarray on rows.G, "
+    "a tracer when a constraint parameter is traced but the state is concrete "
+    "(scene.py; use _checks.values(rows.G) and skip when None)",
+)
+def test_gradient_with_respect_to_rod_length_from_a_fixed_state():
+    # The usual way to ask "how does the motion change with the rod length": a
+    # concrete initial state (on the manifold at this length), a traced length.
+    scene, state0 = pj.scenes.pendulum()
+
+    def f(length):
+        sc = eqx.tree_at(lambda s: s.constraints[0].length, scene, length)
+        return pj.simulate(sc, state0, 0.05, 0.01).q[-1, 1, 0]
+
+    g = np.asarray(jax.grad(f)(jnp.array([1.0])))
+    # (Finite differences would move the state off the manifold; the correctness
+    # of length gradients is checked above with states built from the length.)
+    assert np.all(np.isfinite(g)) and np.all(g != 0), g
+
+
 # ---------------------------------------------------------------------------
 # Degenerate points: values and gradients finite.
 
