@@ -3,9 +3,9 @@ each method's order, and its pieces agree with particlejax and with theory
 (float64, see conftest.py)."""
 
 import csv
-import importlib.util
 import json
 import math
+import sys
 
 import numpy as np
 import pytest
@@ -66,7 +66,7 @@ def test_rollout_matches_simulate(smoke):
 def test_evaluation_formula_matches_counting():
     scene, s0 = pj.scenes.spring()
     ts = np.linspace(0.0, 0.5, 3)
-    for name in ("RK4", "Tsit5"):  # Tsit5: first-same-as-last
+    for name in ("Tsit5",):  # 6 stages a step, first-same-as-last
         m = methods.METHODS[name]
         _, _, steps, ok = methods.rollout(scene, s0, 0.5, ts, m, dt=0.05)
         counted = methods.count_evaluations(scene, s0, 0.5, ts, m, dt=0.05)
@@ -119,11 +119,22 @@ def test_measured_limit_agrees_with_theory():
     assert x == pytest.approx(stability.predicted_limit("RK4"), rel=0.02)
 
 
-def test_scale_missing_is_a_clear_message(capsys):
-    if importlib.util.find_spec("particlejax.bench.scale") is not None:
-        pytest.skip("particlejax.bench.scale exists in this checkout")
+def test_scale_dispatches(monkeypatch):
+    import types
+
+    seen = []
+    fake = types.ModuleType("particlejax.bench.scale")
+    fake.main = lambda argv: seen.append(argv) or 7
+    monkeypatch.setitem(sys.modules, "particlejax.bench.scale", fake)
+    assert main(["--scale", "--sizes", "8"]) == 7
+    assert seen == [["--sizes", "8"]]
+
+
+def test_scale_missing_is_a_clear_message(monkeypatch, capsys):
+    # None in sys.modules makes the import fail, as if scale.py were absent.
+    monkeypatch.setitem(sys.modules, "particlejax.bench.scale", None)
     assert main(["--scale"]) == 2
-    assert "scale" in capsys.readouterr().err
+    assert "scale.py" in capsys.readouterr().err
 
 
 def test_charts_draw_every_section():

@@ -88,7 +88,8 @@ def test_kvaerno5_stable_at_100():
 
 def test_rod_chain_stable_where_stiff_spring_chain_explodes():
     links, dt, t1 = 8, 2e-3, 0.5
-    # The springs' fastest mode puts RK4 at w_max dt = 3.98 > 2 sqrt 2.
+    # The springs' fastest mode puts RK4 at w_max dt = 3.98 > 2 sqrt 2; its
+    # amplitude starts at round-off-sized sag, so it needs a few hundred steps.
     assert stability.chain_highest_frequency(links, 1e6) * dt > 2 * math.sqrt(2)
     springs, s0 = stability.spring_chain(links, 1e6)
     traj = pj.simulate(springs, s0, t1, dt, throw=False)
