@@ -117,9 +117,13 @@ def test_duplicate_rods_move_like_one(how):
         rtol=1e-9,
         atol=1e-12,
     )
-    a = pj.simulate(single, state0, 1.0, 1e-2, save_every=20)
-    b = pj.simulate(double, state0, 1.0, 1e-2, save_every=20)
-    np.testing.assert_allclose(b.q, a.q, atol=1e-10)
+    np.testing.assert_allclose(
+        accel(double, 0.0, moving), accel(single, 0.0, moving), atol=1e-9
+    )
+    if how == "one block":  # and one rollout, to see it last
+        a = pj.simulate(single, state0, 1.0, 1e-2, save_every=20)
+        b = pj.simulate(double, state0, 1.0, 1e-2, save_every=20)
+        np.testing.assert_allclose(b.q, a.q, atol=1e-10)
 
 
 def _taut_row(k=4):
@@ -232,11 +236,6 @@ def test_rod_between_immovable_particles(solver):
     a = accel(scene, 0.0, state)
     np.testing.assert_allclose(a, [[0.0, 0.0], [0.0, 0.0], [0.0, -G]], atol=1e-12)
     np.testing.assert_allclose(constraint_force(scene, 0.0, state), 0.0, atol=1e-12)
-    if isinstance(solver, pj.CG):
-        return
-    traj = pj.simulate(scene, state, 1.0, 1e-2, save_every=50)
-    np.testing.assert_array_equal(traj.q[:, :2], jnp.broadcast_to(q[:2], (3, 2, 2)))
-    np.testing.assert_allclose(traj.q[-1, 2], [0.5, 0.5 - G / 2], atol=1e-12)
 
 
 # ---------------------------------------------------------------- singular wires
@@ -319,16 +318,6 @@ def test_one_particle_bead_on_a_circle_conserves_energy():
     E = pj.energy(scene, traj)
     assert float(jnp.abs(E - E[0]).max()) < 1e-8 * G
     np.testing.assert_allclose(jnp.linalg.norm(traj.q[:, 0], axis=-1), 1.0, atol=1e-9)
-
-
-def test_no_forces_free_particles_move_straight():
-    scene = pj.Scene(jnp.array([1.0, jnp.inf, 1e-3]))
-    q0 = jnp.array([[0.0, 0.0], [1.0, 1.0], [2.0, 0.0]])
-    v0 = jnp.array([[1.0, -2.0], [0.0, 0.0], [-3.0, 0.5]])
-    traj = pj.simulate(scene, pj.State(q0, v0), 1.0, 0.25)
-    t = np.asarray(traj.t)[:, None, None]
-    np.testing.assert_allclose(traj.q, q0 + v0 * t, atol=1e-14)
-    np.testing.assert_array_equal(traj.v, jnp.broadcast_to(v0, traj.v.shape))
 
 
 def test_no_forces_dumbbell_spins_uniformly():

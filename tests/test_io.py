@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import pickle
 
+import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -207,9 +208,12 @@ def _blow_up_at(T, scene, state0):
     assert not np.asarray(traj.valid[25:]).any()
     assert np.isinf(np.asarray(traj.t[26:])).all()
 
-    stopped = pj.simulate(bomb, state0, 2.45, DT, save_every=10)
-    np.testing.assert_allclose(kept.q, stopped.q[:25], rtol=0, atol=1e-13)
-    np.testing.assert_allclose(kept.v, stopped.v[:25], rtol=0, atol=1e-13)
+    # A run that never blows up (the bomb set for later: the same compiled program)
+    # computes the same rows up to T, so they are those of a run stopped before T.
+    later = eqx.tree_at(lambda s: s.forces[-1].T, bomb, jnp.asarray(1e9))
+    whole = pj.simulate(later, state0, 4.0, DT, save_every=10)
+    np.testing.assert_array_equal(kept.q, whole.q[:25])
+    np.testing.assert_array_equal(kept.v, whole.v[:25])
     return kept
 
 
