@@ -36,13 +36,16 @@ def _finite(x):
     return x is not None and math.isfinite(x) and x > 0
 
 
-def work_precision(records, problem: str, *, x: str = "wall_per_sim_s", ax=None):
+def work_precision(
+    records, problem: str, *, x: str = "wall_per_sim_s", ax=None, floor=None
+):
     """Final-time error against cost for one problem, log-log, one line per method.
 
     records: the work-precision records (dicts with problem, method, error and the
     cost column `x`: "wall_per_sim_s" (seconds of wall time per simulated second)
     or "evaluations" (vector-field evaluations)). Runs that blew up, or ended with
-    an error above 1, are left out.
+    an error above 1, are left out. floor: how far the reference itself was
+    checked (drawn as a band: errors below it are not resolved).
     """
     if ax is None:
         fig, (ax,) = _figure()
@@ -80,6 +83,14 @@ def work_precision(records, problem: str, *, x: str = "wall_per_sim_s", ax=None)
         if x == "wall_per_sim_s"
         else "vector-field evaluations"
     )
+    if floor:
+        ax.axhspan(
+            ax.get_ylim()[0],
+            floor,
+            color="0.85",
+            zorder=0,
+            label="reference checked to",
+        )
     ax.set_ylabel("final-time error, max |q - q_ref|")
     ax.set_title(f"{problem}: error against {'time' if x != 'evaluations' else 'work'}")
     ax.grid(True, which="major", alpha=0.3)
@@ -87,11 +98,11 @@ def work_precision(records, problem: str, *, x: str = "wall_per_sim_s", ax=None)
     return fig
 
 
-def work_precision_pair(records, problem: str):
+def work_precision_pair(records, problem: str, floor=None):
     """Error against wall time and against evaluations, side by side."""
     fig, (a, b) = _figure(2)
-    work_precision(records, problem, x="wall_per_sim_s", ax=a)
-    work_precision(records, problem, x="evaluations", ax=b)
+    work_precision(records, problem, x="wall_per_sim_s", ax=a, floor=floor)
+    work_precision(records, problem, x="evaluations", ax=b, floor=floor)
     return fig
 
 

@@ -138,7 +138,12 @@ def main(argv: list[str] | None = None) -> int:
             built, quick=quick, repeats=repeats, methods=methods, log=log
         )
         results["problems"] = {
-            p.name: {"t1": p.t1, "reference": p.reference, "validation": p.validation}
+            p.name: {
+                "t1": p.t1,
+                "reference": p.reference,
+                "validation": p.validation,
+                "checked_to": p.checked_to,
+            }
             for p in built
         }
         results["work_precision"] = records
@@ -218,11 +223,11 @@ def write_charts(results: dict, out: str, log=print) -> list[str]:
         fig.savefig(path, dpi=110)
         made.append(path)
 
-    for problem in results.get("problems", {}):
-        save(
-            charts.work_precision_pair(results["work_precision"], problem),
-            f"wp_{problem}.png",
+    for problem, info in results.get("problems", {}).items():
+        fig = charts.work_precision_pair(
+            results["work_precision"], problem, floor=info.get("checked_to")
         )
+        save(fig, f"wp_{problem}.png")
     if "amplification" in results:
         save(charts.amplification(results["amplification"]), "amplification.png")
         save(

@@ -37,6 +37,8 @@ class Problem:
     e_ref: the exact energy at ts, shape (K,).
     separable: SemiImplicitEuler applies (no constraints, no velocity forces).
     reference: where the reference comes from.  validation: how it was checked.
+    checked_to: for a reference computed here, its largest gap to the independent
+    one: errors below it are not resolved (None: closed form or scipy itself).
     """
 
     name: str
@@ -50,6 +52,7 @@ class Problem:
     separable: bool
     reference: str
     validation: dict
+    checked_to: float | None = None
 
 
 # -- n-link pendulum in angle coordinates (the independent reference) ---------------
@@ -281,6 +284,7 @@ def chain8(t1=1.0, links=8, *, validate_long=True) -> Problem:
         False,
         "particlejax diffrax.Dopri8 + PIDController rtol = atol = 1e-12",
         validation,
+        max(v for k, v in validation.items() if k.startswith("pj_dopri8_vs_angle")),
     )
 
 
