@@ -174,16 +174,27 @@ def test_cloth_rejects_bad_arguments():
         scenes.cloth(1, 4)
 
 
-@pytest.mark.parametrize("shape", scenes.WIRES)
-def test_bead_stays_on_its_wire(shape):
-    x0 = 0.3 if shape == "figure8" else 0.6
-    scene, s0 = scenes.bead_on_wire(shape, x0)
-    assert on_manifold(scene, s0)
-    traj = run(scene, s0, 1.0)
-    phi = scene.constraints[0].phi
-    assert np.abs(jax.vmap(phi)(traj.q[:, 0])).max() < 1e-8
-    assert drift(scene, traj) < 1e-7
-    assert np.ptp(np.asarray(traj.q[:, 0, 0])) > 0.1  # it slid
+def test_beads_stay_on_their_wires():
+    # One bead per catalog wire, side by side in one scene: one compilation.
+    beads = [
+        scenes.bead_on_wire(s, 0.3 if s == "figure8" else 0.6) for s in scenes.WIRES
+    ]
+    for scene, s0 in beads:
+        assert on_manifold(scene, s0)
+    together = pj.Scene(
+        jnp.concatenate([sc.mass for sc, _ in beads]),
+        beads[0][0].forces,
+        [pj.OnSurface([k], sc.constraints[0].phi) for k, (sc, _) in enumerate(beads)],
+    )
+    s0 = pj.State(jnp.concatenate([s.q for _, s in beads]))
+    traj = run(together, s0, 1.0)
+    for k, (scene, _) in enumerate(beads):
+        shape = scenes.WIRES[k]
+        alone = pj.Trajectory(traj.t, traj.q[:, k : k + 1], traj.v[:, k : k + 1])
+        phi = scene.constraints[0].phi
+        assert np.abs(jax.vmap(phi)(alone.q[:, 0])).max() < 1e-8, shape
+        assert drift(scene, alone) < 1e-7, shape
+        assert np.ptp(np.asarray(alone.q[:, 0, 0])) > 0.1, shape  # it slid
 
 
 def test_bead_on_a_parabola_has_the_small_oscillation_period():
