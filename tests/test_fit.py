@@ -97,22 +97,24 @@ def test_recovers_every_spring_of_a_noisy_lattice_batch():
 
 def test_multiple_shooting_recovers_a_chaotic_double_pendulum():
     # Over 6 s the double pendulum's rollout depends chaotically on g and the rod
-    # lengths: single shooting stalls far from the truth, 12 segments of 0.5 s fit.
+    # lengths: single shooting stalls far from the truth (about 14% off here),
+    # 12 segments of 0.5 s recover them (about 0.3%).
     angles = (2.0, 2.5)
     truth, state0 = pj.scenes.double_pendulum(angles=angles)
-    observed = positions_only(pj.simulate(truth, state0, 6.0, 0.02, save_every=5))
+    observed = positions_only(pj.simulate(truth, state0, 6.0, 0.02))
     guess, _ = pj.scenes.double_pendulum(lengths=(1.1, 0.9), g=8.0, angles=angles)
     select = lambda s: (s.forces[0].g, s.constraints[0].length)
 
     def error(shooting):
-        fitted, _ = fit(guess, observed, select, dt=0.02, steps=25, shooting=shooting)
+        fitted, _ = fit(guess, observed, select, dt=0.02, steps=40, shooting=shooting)
         g = np.asarray(fitted.forces[0].g)
         lengths = np.asarray(fitted.constraints[0].length)
         return max(np.max(np.abs(g - [0.0, -9.81])) / 9.81, np.max(np.abs(lengths - 1)))
 
-    multiple, single = error(12), error(1)
+    multiple = error(12)
     assert multiple <= 1e-2, multiple
-    assert single >= 5 * multiple, (single, multiple)
+    single = error(1)
+    assert single >= max(5e-2, 5 * multiple), (single, multiple)
 
 
 def test_bad_arguments_fail_early():
