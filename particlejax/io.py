@@ -539,8 +539,10 @@ def simulate_to_file(
         k = len(chunks)
         steps = min(chunk_steps, total - done)
         offset = t0 + done * dt
-        # The last chunk ends at t1 itself, as one uninterrupted run does.
-        span = steps * dt if done + steps < total else (t1 - t0) - done * dt
+        # A short last chunk ends at t1 itself, as one uninterrupted run does; a
+        # full one keeps the chunks' span (one ulp from t1 at most), so it reuses
+        # their compiled program.
+        span = steps * dt if steps == chunk_steps else (t1 - t0) - done * dt
         kwargs = dict(simulate_kwargs)
         if k > 0:
             kwargs["manifold_tol"] = math.inf

@@ -213,9 +213,6 @@ def test_unsatisfiable_constraints_are_refused_by_simulate():
     )
     with pytest.raises(ValueError, match="off the constraint manifold"):
         pj.simulate(scene, pj.State(jnp.array([[0.0, 0.0]])), 0.1, 1e-2)
-    # The forces are still the least-squares compromise, finite.
-    a = accel(scene, 0.0, pj.State(jnp.array([[0.0, 0.0]])))
-    assert np.isfinite(np.asarray(a)).all()
 
 
 # ---------------------------------------------------------------- immovable

@@ -240,7 +240,7 @@ def test_blow_up_of_a_constrained_scene_keeps_the_rows_before_it(chain):
 def test_streamed_rollout_equals_one_run(tmp_path, chain, rollout):
     scene, state0 = chain
     status = pj.simulate_to_file(
-        scene, state0, 1.0, DT, tmp_path / "r", chunk_steps=30, save_every=5
+        scene, state0, 1.0, DT, tmp_path / "r", chunk_steps=25, save_every=5
     )
     assert int(status.code) == OK and int(status.steps) == 100
     streamed = pj.load(tmp_path / "r")
@@ -249,12 +249,12 @@ def test_streamed_rollout_equals_one_run(tmp_path, chain, rollout):
     np.testing.assert_allclose(streamed.q, rollout.q, rtol=0, atol=1e-12)
     np.testing.assert_allclose(streamed.v, rollout.v, rtol=0, atol=1e-11)
     manifest = json.loads((tmp_path / "r" / "manifest.json").read_text())
-    assert [c["rows"] for c in manifest["chunks"]] == [7, 6, 6, 2]
+    assert [c["rows"] for c in manifest["chunks"]] == [6, 5, 5, 5]
 
     # Running again finds it complete and computes nothing new.
     mtime = (tmp_path / "r" / "chunk-00000.npz").stat().st_mtime_ns
     again = pj.simulate_to_file(
-        scene, state0, 1.0, DT, tmp_path / "r", chunk_steps=30, save_every=5
+        scene, state0, 1.0, DT, tmp_path / "r", chunk_steps=25, save_every=5
     )
     assert int(again.steps) == 100
     assert (tmp_path / "r" / "chunk-00000.npz").stat().st_mtime_ns == mtime
@@ -262,7 +262,7 @@ def test_streamed_rollout_equals_one_run(tmp_path, chain, rollout):
 
 def test_resume_after_a_crash_equals_an_uninterrupted_run(tmp_path, monkeypatch, chain):
     scene, state0 = chain
-    kwargs = dict(chunk_steps=30, save_every=5)
+    kwargs = dict(chunk_steps=25, save_every=5)
     pj.simulate_to_file(scene, state0, 1.0, DT, tmp_path / "whole", **kwargs)
     whole = pj.load(tmp_path / "whole")
 
@@ -283,8 +283,8 @@ def test_resume_after_a_crash_equals_an_uninterrupted_run(tmp_path, monkeypatch,
 
     # Two complete chunks on disk, no half-written third one.
     partial = pj.load(tmp_path / "cut")
-    assert len(partial) == 13
-    _equal(partial, pj.Trajectory(whole.t[:13], whole.q[:13], whole.v[:13]))
+    assert len(partial) == 11
+    _equal(partial, pj.Trajectory(whole.t[:11], whole.q[:11], whole.v[:11]))
     assert not list((tmp_path / "cut").glob("chunk-00002*"))
 
     status = pj.simulate_to_file(scene, state0, 1.0, DT, tmp_path / "cut", **kwargs)
