@@ -573,12 +573,20 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     parser.add_argument("--ks", type=float, default=100.0, help="true stiffness")
     parser.add_argument("--kd", type=float, default=0.5, help="true damping")
-    parser.add_argument("--guess", type=float, default=0.5, help="guess / true")
+    parser.add_argument("--guess", type=float, default=0.8, help="guess / true")
     parser.add_argument("--noise", type=float, default=0.0, help="position noise")
     parser.add_argument("--steps", type=int, default=30, help="optimizer steps")
-    parser.add_argument("--seconds", type=float, default=2.0, help="observed span")
+    parser.add_argument(
+        "--seconds",
+        type=float,
+        default=1.0,
+        help="observed span (a guess far off in frequency over many periods "
+        "falls into a local minimum: try --shooting)",
+    )
+    parser.add_argument("--shooting", type=int, default=1, help="segments")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
+    jax.config.update("jax_enable_x64", True)  # the demo reports 1e-8 errors
 
     from .scenes import spring
 
@@ -596,6 +604,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         state0=state0,
         dt=1e-3,
         steps=args.steps,
+        shooting=args.shooting,
         progress=False,
     )
     seconds = time.perf_counter() - start
