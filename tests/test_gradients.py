@@ -140,13 +140,6 @@ def test_gradients_match_central_differences_and_float32(solver):
         assert err <= 1e-3, f"{key}: float32 relative error {err:.2e}"
 
 
-@pytest.mark.xfail(
-    strict=True,
-    raises=jax.errors.TracerArrayConversionError,
-    reason="core bug: Scene.check_state's _check_normals calls np.asarray on rows.G, "
-    "a tracer when a constraint parameter is traced but the state is concrete "
-    "(scene.py; use _checks.values(rows.G) and skip when None)",
-)
 def test_gradient_with_respect_to_rod_length_from_a_fixed_state():
     # The usual way to ask "how does the motion change with the rod length": a
     # concrete initial state (on the manifold at this length), a traced length.
@@ -156,10 +149,42 @@ def test_gradient_with_respect_to_rod_length_from_a_fixed_state():
         sc = eqx.tree_at(lambda s: s.constraints[0].length, scene, length)
         return pj.simulate(sc, state0, 0.05, 0.01).q[-1, 1, 0]
 
-    g = np.asarray(jax.grad(f)(jnp.array([1.0])))
+    g = np.asarray(jax.jit(jax.grad(f))(jnp.array([1.0])))
     # (Finite differences would move the state off the manifold; the correctness
     # of length gradients is checked above with states built from the length.)
     assert np.all(np.isfinite(g)) and np.all(g != 0), g
+
+
+class Circle(eqx.Module):
+    """phi(x) = |x|^2 - radius^2, a wire with a parameter jax.grad reaches."""
+
+    radius: jax.Array
+
+    def __call__(self, x):
+        return jnp.sum(x * x) - self.radius**2
+
+
+@pytest.mark.xfail(
+    strict=True,
+    raises=jax.errors.TracerArrayConversionError,
+    reason="core bug: Scene.check_state's _check_normals calls np.asarray(rows.G), "
+    "a tracer under jax.jit when a wire parameter is traced but the state is "
+    "concrete (scene.py; use _checks.values(rows.G) and skip the check when it is None)",
+)
+def test_gradient_with_respect_to_a_wire_parameter_from_a_fixed_state():
+    scene = pj.Scene(
+        jnp.array([1.0]),
+        [pj.Gravity([0.0, -9.81])],
+        [pj.OnSurface([0], Circle(jnp.array(1.0)))],
+    )
+    state0 = pj.State(jnp.array([[1.0, 0.0]]))
+
+    def f(radius):
+        sc = eqx.tree_at(lambda s: s.constraints[0].phi.radius, scene, radius)
+        return pj.simulate(sc, state0, 0.05, 0.01).q[-1, 0, 1]
+
+    g = np.asarray(jax.jit(jax.grad(f))(jnp.array(1.0)))
+    assert np.isfinite(g) and g != 0, g
 
 
 # ---------------------------------------------------------------------------
