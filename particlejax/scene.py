@@ -163,9 +163,9 @@ def _check_normals(constraints, state: State) -> None:
             continue
         with jax.ensure_compile_time_eval():
             rows = _linearize(block, state.q, state.v)
-        G = np.asarray(rows.G)
-        if G.shape[0] == 0:
-            continue
+        G = _checks.values(rows.G)
+        if G is None or G.shape[0] == 0:
+            continue  # a traced parameter (e.g. a wire's, under jax.grad): no values
         norm = np.sqrt(np.sum(G.reshape(G.shape[0], -1) ** 2, axis=1))
         # Library residuals are lengths (gradients of order 1), a user's may have
         # any unit: relative to the largest row, only a true zero is refused.
