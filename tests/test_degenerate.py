@@ -286,9 +286,10 @@ def test_zero_particles():
 
 @pytest.mark.xfail(
     strict=True,
-    raises=ZeroDivisionError,
-    reason="core bug: a constraint block with no rows (m = 0) crashes Dense.solve "
-    "(J.reshape(0, -1)); dynamics should skip the solve when the stacked m is 0",
+    reason="core bug: a constraint block with no rows (m = 0) crashes the multiplier "
+    "solve (Dense: ZeroDivisionError from J.reshape(0, -1); Tridiagonal: lineax "
+    "'lower_diagonal and diagonal do not have consistent size'); dynamics should "
+    "skip the solve when the stacked m is 0",
 )
 @pytest.mark.parametrize("n", [0, 2])
 def test_empty_constraint_block(n):
