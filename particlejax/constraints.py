@@ -107,6 +107,18 @@ class LocalConstraint(Constraint):
         """Per-element parameters, a pytree with leading axis E (or None)."""
         return None
 
+    def rows_per_element(self, d: int) -> int:
+        """r, the residuals of one element (found by tracing `local` once)."""
+        k = self.particles().shape[1]
+        x = jax.ShapeDtypeStruct((k, d), jnp.result_type(float))
+        p = jax.tree_util.tree_map(
+            lambda a: jax.ShapeDtypeStruct(a.shape[1:], a.dtype), self.params()
+        )
+        return jax.eval_shape(self.local, x, p).shape[0]
+
+    def size(self, n, d):
+        return self.particles().shape[0] * self.rows_per_element(d)
+
     def residual(self, q):
         return jax.vmap(self.local)(q[self.particles()], self.params()).reshape(-1)
 
@@ -171,6 +183,9 @@ class Pin(LocalConstraint):
         _check_points("Pin.at", at)
         self.at = at
 
+    def rows_per_element(self, d):
+        return d
+
     def particles(self):
         return self.i[:, None]
 
@@ -219,6 +234,9 @@ class Rod(LocalConstraint):
             "Rod.length", length, self.i.shape, "rods", positive=True
         )
 
+    def rows_per_element(self, d):
+        return 1
+
     def particles(self):
         return jnp.stack([self.i, self.j], axis=1)
 
@@ -265,6 +283,9 @@ class OnCircle(LocalConstraint):
             "OnCircle.radius", radius, (b,), "beads", positive=True
         )
 
+    def rows_per_element(self, d):
+        return 1
+
     def particles(self):
         return self.i[:, None]
 
@@ -298,6 +319,9 @@ class OnSurface(LocalConstraint):
     def __init__(self, i, phi):
         self.i = _checks.as_index("OnSurface.i", i)
         self.phi = as_callable("OnSurface.phi", phi)
+
+    def rows_per_element(self, d):
+        return 1
 
     def particles(self):
         return self.i[:, None]

@@ -78,20 +78,23 @@ def _manifold_tolerance(q, v):
     return 1e3 * eps * scale, 1e3 * eps * (scale + jnp.max(jnp.abs(v), initial=0.0))
 
 
+@eqx.filter_jit
+def _violation(scene: Scene, state: State, tol):
+    """(max |C|, max |J v|, their tolerances, whether either is exceeded)."""
+    jac = linearize(scene.constraints, state.q, state.v)
+    c = jnp.max(jnp.abs(jac.C), initial=0.0)
+    cdot = jnp.max(jnp.abs(jac.Cdot), initial=0.0)
+    tol_c, tol_cdot = (
+        _manifold_tolerance(state.q, state.v) if tol is None else (tol, tol)
+    )
+    return c, cdot, tol_c, tol_cdot, (c > tol_c) | (cdot > tol_cdot)
+
+
 def _check_on_manifold(scene: Scene, state: State, tol):
     """Refuse a state off C = 0 or J v = 0, pointing to pj.project."""
     if not scene.constraints:
         return state
-    # Evaluated now when the state is concrete, even inside a caller's jax.jit.
-    with jax.ensure_compile_time_eval():
-        jac = linearize(scene.constraints, state.q, state.v)
-        if jac.m == 0:
-            return state
-        c, cdot = jnp.max(jnp.abs(jac.C)), jnp.max(jnp.abs(jac.Cdot))
-        tol_c, tol_cdot = (
-            _manifold_tolerance(state.q, state.v) if tol is None else (tol, tol)
-        )
-        bad = (c > tol_c) | (cdot > tol_cdot)
+    c, cdot, tol_c, tol_cdot, bad = _violation(scene, state, tol)
     hint = (
         "the initial state is off the constraint manifold (|C| or |J v| above "
         "tolerance); call pj.project(scene, state) first, or pass a larger manifold_tol"

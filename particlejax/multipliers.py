@@ -141,6 +141,10 @@ def linearize(constraints, q, v) -> Jacobian:
 
 
 def _regularisation(dtype):
+    # sqrt(eps): 1.5e-8 in float64, 3.5e-4 in float32. Smaller lets the null space
+    # of a singular, inconsistent system (lam ~ b / eps) lose accelerations to
+    # rounding, and makes CG on stiff cloths stall; after the refinement step the
+    # bias on a well-posed system is (eps / lambda)^2.
     return float(jnp.finfo(dtype).eps) ** 0.5
 
 
@@ -290,8 +294,8 @@ class CG(MultiplierSolver):
     through the iterations.
 
     rtol, atol: stopping tolerances, each relative to the largest entry of the
-    right-hand side; None means eps**0.75 of the dtype (about 2e-12 in float64,
-    6e-6 in float32).
+    right-hand side; None means eps**(5/8) of the dtype (about 1.6e-10 in
+    float64, 4.8e-5 in float32).
     max_steps: iteration cap per solve; None means 10 m. Reaching it does not
     raise: `Info.converged` (see `pj.solve_info`) reports it.
     """
@@ -322,7 +326,8 @@ class CG(MultiplierSolver):
         op = lx.FunctionLinearOperator(
             matvec, jax.ShapeDtypeStruct(b.shape, b.dtype), lx.positive_semidefinite_tag
         )
-        tol = float(jnp.finfo(b.dtype).eps) ** 0.75
+        # eps^(5/8); tighter stalls at round-off on ill-conditioned cloths.
+        tol = float(jnp.finfo(b.dtype).eps) ** 0.625
         rtol = tol if self.rtol is None else self.rtol
         atol = rtol if self.atol is None else self.atol
         solver = lx.CG(rtol=rtol, atol=atol, max_steps=self.max_steps)

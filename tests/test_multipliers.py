@@ -36,7 +36,9 @@ def test_dense_and_cg_agree_on_a_10x10_cloth():
     q = q + 0.02 * jnp.asarray(rng.normal(size=q.shape))
     state = pj.project(scene, pj.State(q, jnp.asarray(rng.normal(size=q.shape))))
     a_dense = pj.acceleration(scene, 0.0, state)
-    a_cg = pj.acceleration(eqx_replace_solver(scene, pj.CG()), 0.0, state)
+    a_cg = pj.acceleration(
+        eqx_replace_solver(scene, pj.CG(rtol=1e-13, atol=1e-13)), 0.0, state
+    )
     assert float(jnp.max(jnp.abs(a_dense))) > 1.0  # a real test: large accelerations
     np.testing.assert_allclose(a_cg, a_dense, atol=1e-10)
 
