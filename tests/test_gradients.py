@@ -164,13 +164,6 @@ class Circle(eqx.Module):
         return jnp.sum(x * x) - self.radius**2
 
 
-@pytest.mark.xfail(
-    strict=True,
-    raises=jax.errors.TracerArrayConversionError,
-    reason="core bug: Scene.check_state's _check_normals calls np.asarray(rows.G), "
-    "a tracer under jax.jit when a wire parameter is traced but the state is "
-    "concrete (scene.py; use _checks.values(rows.G) and skip the check when it is None)",
-)
 def test_gradient_with_respect_to_a_wire_parameter_from_a_fixed_state():
     scene = pj.Scene(
         jnp.array([1.0]),
