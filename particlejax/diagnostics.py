@@ -97,6 +97,8 @@ def _project(scene: Scene, state: State, iterations: int) -> State:
 
     def correction(q, u, residual):
         jac = linearize(scene.constraints, q, u)
+        if jac.m == 0:
+            return jnp.zeros_like(q)
         r = residual(jac)
         lam, _ = solver.solve(jac, w, r)
         return w[:, None] * jac.rmv(lam)

@@ -10,7 +10,7 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from .multipliers import Info, multipliers
+from .multipliers import Info, linearize, rhs
 from .scene import Scene
 from .state import State
 
@@ -26,12 +26,14 @@ def applied_force(scene: Scene, t, state: State) -> Float[Array, "n d"]:
 def _solve(scene: Scene, t, state: State):
     """(Q, Qc, Info): applied and constraint forces, shape (n, d) each."""
     Q = applied_force(scene, t, state)
-    w = scene.inverse_mass
+    free = Q, jnp.zeros_like(Q), Info(jnp.array(0), jnp.array(True))
     if not scene.constraints:
-        return Q, jnp.zeros_like(Q), Info(jnp.array(0), jnp.array(True))
-    lam, jac, info = multipliers(
-        scene.constraints, scene.solver, scene.feedback, w, state.q, state.v, Q
-    )
+        return free
+    jac = linearize(scene.constraints, state.q, state.v)
+    if jac.m == 0:  # blocks of no rows: nothing to solve
+        return free
+    w = scene.inverse_mass
+    lam, info = scene.solver.solve(jac, w, rhs(jac, w, Q, scene.feedback))
     return Q, jac.rmv(lam), info
 
 

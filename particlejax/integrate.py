@@ -186,8 +186,8 @@ def _rollout(
         # Save every k-th step itself: exact values, no interpolation.
         rows = diffrax.SubSaveAt(t0=True, steps=save_every, t1=True)
     else:
-        grid = np.minimum(t0 + dt * save_every * np.arange(n_save), t1)
-        rows = diffrax.SubSaveAt(ts=jnp.asarray(grid, dtype=jnp.result_type(float)))
+        steps = jnp.arange(n_save, dtype=jnp.result_type(float))
+        rows = diffrax.SubSaveAt(ts=jnp.minimum(t0 + dt * save_every * steps, t1))
     saveat = diffrax.SaveAt(subs=(rows, diffrax.SubSaveAt(t1=True)))
     sol = diffrax.diffeqsolve(
         term,
@@ -293,8 +293,35 @@ def simulate(
     dt = _number("dt", dt)
     if t1 <= t0:
         raise ValueError(f"t1: must be > t0 = {t0}, got {t1}")
-    if not isinstance(save_every, (int, np.integer)) or save_every < 1:
+    if (
+        isinstance(save_every, bool)
+        or not isinstance(save_every, (int, np.integer))
+        or save_every < 1
+    ):
         raise ValueError(f"save_every: must be an int >= 1, got {save_every!r}")
+    if not isinstance(throw, bool):
+        raise TypeError(f"throw: expected True or False, got {throw!r}")
+    if solver is not None and not isinstance(solver, diffrax.AbstractSolver):
+        raise TypeError(
+            f"solver: expected a diffrax solver instance such as pj.RK4() or "
+            f"diffrax.Tsit5(), got {solver!r} (the multiplier solve, pj.Dense() or "
+            "pj.CG(), is the Scene's solver)"
+        )
+    if stepsize_controller is not None and not isinstance(
+        stepsize_controller, diffrax.AbstractStepSizeController
+    ):
+        raise TypeError(
+            "stepsize_controller: expected a diffrax step-size controller such as "
+            f"diffrax.PIDController(rtol=..., atol=...), got {stepsize_controller!r}"
+        )
+    if max_steps is not None and (
+        isinstance(max_steps, bool)
+        or not isinstance(max_steps, (int, np.integer))
+        or max_steps < 1
+    ):
+        raise ValueError(f"max_steps: must be an int >= 1, got {max_steps!r}")
+    if manifold_tol is not None and manifold_tol != float("inf"):  # inf: no check
+        manifold_tol = _number("manifold_tol", manifold_tol)
     for name, x in (("state0.q", state0.q), ("state0.v", state0.v)):
         a = _checks.values(x)
         if a is not None and not np.all(np.isfinite(a)):
@@ -324,12 +351,15 @@ def simulate(
     if adjoint is None:
         adjoint = diffrax.RecursiveCheckpointAdjoint()
     meter = diffrax.TqdmProgressMeter() if progress else diffrax.NoProgressMeter()
+    # Times as arrays, not Python floats: a new t1 or dt of the same step count
+    # reuses the compiled rollout.
+    time = lambda x: jnp.asarray(x, dtype=jnp.result_type(float))
     traj = _rollout(
         scene,
         state0,
-        t0,
-        t1,
-        dt,
+        time(t0),
+        time(t1),
+        time(dt),
         solver,
         controller,
         int(save_every),

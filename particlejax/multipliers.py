@@ -11,18 +11,21 @@ O(nnz). `Dense` and `CG` solve the system behind one interface.
 
 Redundant constraints make J W J^T singular (a rigid triangle with an extra rod, a
 rod between two immovable particles), and a taut straight row of rods under a
-transverse load makes it singular with b outside its range. Both solvers therefore
-solve the Tikhonov-regularised system M = A + eps D, D = diag(A) (ones for rows
-that touch only immovable particles), eps = sqrt(dtype epsilon), with one step of
-iterated refinement:
+transverse load makes it singular with b outside its range. Every solver therefore
+solves the Tikhonov-regularised system M = A + eps D, D = diag(A) (ones for rows
+that touch only immovable particles), eps = sqrt(dtype epsilon), refined by
+iterated Tikhonov:
 
-    lam1 = M^-1 b,   lam = lam1 + M^-1 (eps D lam1).
+    lam_0 = M^-1 b,   lam_k+1 = lam_0 + M^-1 (eps D lam_k)
 
-M is positive definite always. In the range of A the error is (eps / lambda)^2,
-below working precision for any well-posed system; in its null space lam grows
-only like b / eps, where J^T of it vanishes (a null vector x of A has
-W^(1/2) J^T x = 0), so the accelerations are those of the least-squares answer
-and nothing overflows.
+(k = REFINEMENTS = 1 step). M is positive definite always. In a mode of A of
+(Jacobi-scaled) eigenvalue lambda the error is (eps / lambda)^(k + 1): working
+precision for well-posed systems, but 1e-3 relative at lambda = 4e-7 (nearly
+collinear rods with masses 1e6 apart: a known limit, tests/test_properties.py).
+In the null space of A, lam grows only like (k + 1) b / eps, where J^T of it
+vanishes (a null vector x of A has W^(1/2) J^T x = 0), so the accelerations are
+those of the least-squares answer (in the Jacobi-scaled norm) and nothing
+overflows.
 """
 
 from __future__ import annotations
@@ -136,8 +139,28 @@ def superdiagonal(jac: Jacobian, w) -> Float[Array, " m-1"]:
 
 
 def linearize(constraints, q, v) -> Jacobian:
-    """Linearise every constraint block at (q, v)."""
-    return Jacobian(tuple(c.linearize(q, v) for c in constraints), q.shape[0])
+    """Linearise every constraint block at (q, v); blocks of no rows are left out."""
+    rows = (c.linearize(q, v) for c in constraints)
+    return Jacobian(tuple(r for r in rows if r.C.shape[0] > 0), q.shape[0])
+
+
+# One step. More would shrink the bias in nearly singular modes ((eps/lambda)^(k+1))
+# but grow the null-space part of lam of a singular, inconsistent system (k b / eps),
+# whose rounding then drives a kicked taut row of rods unstable (measured: k = 2 or
+# 3 blow up at t = 0.68 where k = 1 runs; tests/test_degenerate.py).
+REFINEMENTS = 1
+
+
+def _refined(solve, r, eps_r):
+    """Iterated Tikhonov: x0 = M^-1 r, x_k+1 = x0 + M^-1 (eps D x_k), k = REFINEMENTS.
+
+    `eps_r(x)` gives eps D x in the solve's own scaling. After k steps the error in
+    a mode of eigenvalue lambda is (eps / lambda)^(k + 1)."""
+    x0 = solve(r)
+    x = x0
+    for _ in range(REFINEMENTS):
+        x = x0 + solve(eps_r(x))
+    return x
 
 
 def _regularisation(dtype):
@@ -195,8 +218,7 @@ class Dense(MultiplierSolver):
         # throw=False: a blown-up state must reach simulate's non-finite check,
         # which names the time, rather than stop here inside lineax.
         solve = lambda r: lx.linear_solve(op, r, solver, state=state, throw=False).value
-        y1 = solve(s * b)
-        y = y1 + solve(eps * y1)
+        y = _refined(solve, s * b, lambda y: eps * y)
         return s * y, Info(jnp.array(0), jnp.array(True))
 
 
@@ -216,8 +238,7 @@ class Tridiagonal(MultiplierSolver):
         solver = lx.Tridiagonal()
         state = solver.init(op, {})
         solve = lambda r: lx.linear_solve(op, r, solver, state=state, throw=False).value
-        y1 = solve(s * b)
-        y = y1 + solve(eps * y1)
+        y = _refined(solve, s * b, lambda y: eps * y)
         return s * y, Info(jnp.array(0), jnp.array(True))
 
 
@@ -307,12 +328,18 @@ class CG(MultiplierSolver):
     def __check_init__(self):
         for name in ("rtol", "atol"):
             value = getattr(self, name)
-            if value is not None and not (np.isfinite(value) and value >= 0):
+            if value is None:
+                continue
+            if isinstance(value, bool) or not isinstance(value, (int, float)):
+                raise TypeError(f"CG.{name}: expected a number, got {value!r}")
+            if not (np.isfinite(value) and value >= 0):
                 raise ValueError(
                     f"CG.{name}: must be a finite number >= 0, got {value}"
                 )
         if self.max_steps is not None and not (
-            isinstance(self.max_steps, int) and self.max_steps > 0
+            isinstance(self.max_steps, int)
+            and not isinstance(self.max_steps, bool)
+            and self.max_steps > 0
         ):
             raise ValueError(f"CG.max_steps: must be an int > 0, got {self.max_steps}")
 
@@ -395,10 +422,3 @@ def rhs(jac: Jacobian, w, Q, feedback: Baumgarte) -> Float[Array, " m"]:
         - feedback.ks * jac.C
         - feedback.kd * jac.Cdot
     )
-
-
-def multipliers(scene_constraints, solver, feedback, w, q, v, Q, lam0=None):
-    """lam, shape (m,), the Jacobian and the solve's Info for one state."""
-    jac = linearize(scene_constraints, q, v)
-    lam, info = solver.solve(jac, w, rhs(jac, w, Q, feedback), lam0)
-    return lam, jac, info

@@ -284,18 +284,13 @@ def test_zero_particles():
     assert float(pj.violation(scene, state)[0]) == 0.0
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="core bug: a constraint block with no rows (m = 0) crashes the multiplier "
-    "solve (Dense: ZeroDivisionError from J.reshape(0, -1); Tridiagonal: lineax "
-    "'lower_diagonal and diagonal do not have consistent size'); dynamics should "
-    "skip the solve when the stacked m is 0",
-)
 @pytest.mark.parametrize("n", [0, 2])
 def test_empty_constraint_block(n):
     scene = pj.Scene(jnp.ones(n), [pj.Gravity([0.0, -G])], [pj.Rod([], [], 1.0)])
     state = pj.State(jnp.zeros((n, 2)))
-    np.testing.assert_allclose(accel(scene, 0.0, state), jnp.zeros((n, 2)) + [0, -G])
+    np.testing.assert_allclose(
+        accel(scene, 0.0, state), jnp.zeros((n, 2)) + jnp.array([0.0, -G])
+    )
 
 
 def test_one_particle_falls_on_a_parabola():

@@ -258,12 +258,6 @@ def test_cg_refuses_bad_settings(arg, value):
     _assert_refused(excinfo, pj.CG, arg)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="multipliers.py: CG.__check_init__ sends a str or an array tolerance to "
-    "np.isfinite (a raw numpy TypeError / 'truth value is ambiguous' ValueError "
-    "naming nothing) and accepts max_steps=True as 1",
-)
 @pytest.mark.parametrize(
     "arg, value",
     [("rtol", "x"), ("atol", [1e-3, 1e-3]), ("max_steps", True)],
@@ -402,12 +396,6 @@ def test_simulate_refuses_bad_arguments(name, value):
     assert name in str(e), f"message does not name {name!r}: {e}"
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="integrate.py: simulate does not check solver, stepsize_controller, "
-    "max_steps or manifold_tol; they fail inside diffrax (AttributeError, "
-    "IndexError, 'Must have at least one checkpoint') or in a comparison",
-)
 @pytest.mark.parametrize(
     "name, value",
     [

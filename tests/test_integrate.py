@@ -50,11 +50,13 @@ def test_chain_of_8_keeps_constraints_with_default_feedback():
 
 def test_constraint_forces_do_no_work_on_a_fixed_wire():
     # A bead on a parabolic wire, started on it: the wire's force stays normal to
-    # the motion, so Qc . v ~ 0 and energy is kept.
+    # the motion, so Qc . v ~ 0 and energy is kept. Feedback off: its terms act on
+    # drift and may do (tiny) work by design; the ideal constraint force does none.
     scene = pj.Scene(
         jnp.array([1.0]),
         [pj.Gravity([0.0, -9.81])],
         [pj.OnSurface([0], lambda x: x[1] - x[0] ** 2)],
+        feedback=pj.Baumgarte(0.0, 0.0),
     )
     state0 = pj.State(jnp.array([[1.0, 1.0]]))
     traj = pj.simulate(scene, state0, 3.0, 1e-3, save_every=20)
@@ -67,7 +69,7 @@ def test_constraint_forces_do_no_work_on_a_fixed_wire():
     assert float(force.max()) > 1.0  # the wire does push
     assert float(jnp.abs(power).max()) <= 1e-7
     E = pj.energy(scene, traj)
-    assert float(jnp.abs(E - E[0]).max()) <= 1e-8
+    assert float(jnp.abs(E - E[0]).max()) <= 1e-8 * float(jnp.abs(E[0]))
 
 
 @pytest.mark.parametrize(

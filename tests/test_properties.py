@@ -440,10 +440,11 @@ WELL_CONDITIONED = 1e-4  # smallest nonzero eigenvalue of the scaled J W J^T
 
 @pytest.mark.xfail(
     strict=True,
-    reason="core issue (multipliers.py): the Tikhonov term eps = sqrt(dtype eps) "
-    "with one refinement step leaves a relative error (eps / lambda)^2 in a mode "
-    "of eigenvalue lambda; nearly collinear rods with masses 1e6 apart give "
-    "lambda ~ 4e-7 and J a + Jdot v off by 1.4e-4 |b| (NumPy pinv: 2e-10)",
+    reason="known limit (multipliers.py): the Tikhonov term eps = sqrt(dtype eps) "
+    "with one refinement step leaves a relative error (eps / lambda)^2 in a mode of "
+    "eigenvalue lambda; nearly collinear rods with masses 1e6 apart give lambda ~ "
+    "4e-7 and J a + Jdot v off by 1.4e-4 |b| (NumPy pinv: 2e-10). More refinement "
+    "steps fix this but make a kicked taut row blow up (see multipliers.REFINEMENTS)",
 )
 def test_ill_conditioned_multipliers_are_accurate():
     """A draw hypothesis found: accelerations must satisfy J a = -Jdot v - ... to

@@ -126,7 +126,7 @@ def test_convergence_order(solver, order, dts):
 def test_rk4_convergence_order_on_the_constrained_pendulum():
     scene, state0 = pj.scenes.pendulum(angle=1.0)
     ref = pj.simulate(scene, state0, 1.0, 1e-4, save_every=10**6).q[-1, 1]
-    dts = [1e-2, 5e-3, 2.5e-3]  # asymptotic: the feedback's rate sqrt(ks) = 10 / s
+    dts = [4e-3, 2e-3, 1e-3]  # asymptotic: the feedback's rate sqrt(ks) ~ 32 / s
     errors = [
         float(
             jnp.linalg.norm(

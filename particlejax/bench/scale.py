@@ -180,8 +180,8 @@ def _us(x):
     return "   n/a    " if x is None else f"{x * 1e6:10.2f} us"
 
 
-def cloths(jax, pj, quick, repeats, log):
-    sizes = [10, 32] if quick else [10, 32, 100]
+def cloths(jax, pj, quick, repeats, log, sizes=None):
+    sizes = sizes or ([10, 32] if quick else [10, 32, 100])
     rows = []
     for size in sizes:
         row = {"system": "cloth", "N": size * size}
@@ -330,6 +330,8 @@ def main(argv: list[str] | None = None) -> int:
         help="directory for scale.json, scale.csv, scale.png",
     )
     parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--cloth-sizes", type=int, nargs="*", default=None)
+    parser.add_argument("--cloth-memory-size", type=int, default=100)
     parser.add_argument("--cloth-memory-steps", type=int, default=10_000)
     parser.add_argument(
         "--skip",
@@ -357,13 +359,17 @@ def main(argv: list[str] | None = None) -> int:
         )
         chart(results, os.path.join(args.out, "scale.png"))
     if "cloths" not in args.skip:
-        results["cloths"] = cloths(jax, pj, args.quick, args.repeats, log)
+        results["cloths"] = cloths(
+            jax, pj, args.quick, args.repeats, log, args.cloth_sizes
+        )
     if "ensemble" not in args.skip:
         results["ensemble"] = ensemble_throughput(
             jax, pj, args.quick, args.repeats, log
         )
     if "memory" not in args.skip and not args.quick:
-        results["cloth_memory"] = cloth_memory(100, args.cloth_memory_steps, log)
+        results["cloth_memory"] = cloth_memory(
+            args.cloth_memory_size, args.cloth_memory_steps, log
+        )
     with open(os.path.join(args.out, "scale.json"), "w") as f:
         json.dump(results, f, indent=1, default=float)
     if "chains" in results:
