@@ -24,3 +24,21 @@ def test_readme_names_the_commands_ci_runs():
         and 'pip install -e ".[test]"' in ci
     )
     assert "pytest -q" in README.read_text() and "pytest -q" in ci
+
+
+def test_readme_fitting_example_runs(capsys):
+    text = README.read_text()
+    block = re.search(
+        r"## Fitting parameters to motion\s+```python\n(.*?)```", text, re.S
+    ).group(1)
+    namespace: dict = {}
+    exec(
+        compile(
+            "import jax.numpy as jnp\nimport particlejax as pj\n" + block,
+            "README.md",
+            "exec",
+        ),
+        namespace,
+    )
+    ks = float(namespace["fitted"].forces[0].ks[0])
+    assert abs(ks - 100.0) / 100.0 < 1e-4

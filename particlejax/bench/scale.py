@@ -140,8 +140,10 @@ def chains(jax, pj, quick, repeats, log):
         steps = _steps_for(n, quick)
         row = {"system": "chain", "N": n, "steps": steps}
         for name, solver in solvers.items():
-            if name == "Dense" and n > 1024:
-                row[name] = None  # (m, m) assembly: minutes per step at 8192 links
+            if (name == "Dense" and n > 128) or (name == "CG" and n > 1024):
+                # Dense assembles (m, m) (seconds per step at 1024 links); CG on a
+                # chain needs O(N) iterations: the tridiagonal solve is the one to use.
+                row[name] = None
                 continue
             import equinox as eqx
 
@@ -181,15 +183,17 @@ def _us(x):
 
 
 def cloths(jax, pj, quick, repeats, log, sizes=None):
+    """The catalog cloth (`pj.scenes.cloth`: 3D, rods, rows curled so the pinned
+    row has slack)."""
     sizes = sizes or ([10, 32] if quick else [10, 32, 100])
     rows = []
     for size in sizes:
         row = {"system": "cloth", "N": size * size}
         for name, solver in {"Dense": pj.Dense(), "CG": pj.CG()}.items():
-            if name == "Dense" and size > 32:
-                row[name] = None
+            if name == "Dense" and size > 10:
+                row[name] = None  # (m, m) with m ~ 2 size^2: use CG
                 continue
-            scene, state0 = cloth(pj, size, size, solver)
+            scene, state0 = pj.scenes.cloth(size, size, solver=solver)
             steps = max(_steps_for(size * size * 2, quick) // 4, 5)
             compile_s, per_step = _time_rollout(pj, jax, scene, state0, steps, repeats)
             row[name], row[f"{name}_compile_s"] = per_step, compile_s
@@ -254,8 +258,7 @@ _MEMORY = textwrap.dedent(
     import jax
     jax.config.update("jax_enable_x64", True)
     import particlejax as pj
-    from particlejax.bench.scale import cloth
-    scene, state0 = cloth(pj, {size}, {size}, pj.CG())
+    scene, state0 = pj.scenes.cloth({size}, {size}, solver=pj.CG())
     start = time.perf_counter()
     traj = pj.simulate(scene, state0, {steps} * 1e-3, 1e-3, save_every=100)
     jax.block_until_ready(traj.q)
