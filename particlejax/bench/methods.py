@@ -17,9 +17,9 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optimistix as optx
 
 import particlejax as pj
+from particlejax.integrate import _nonfinite, _with_tolerances  # as simulate
 
 
 @dataclasses.dataclass(frozen=True)
@@ -73,13 +73,6 @@ def evaluations(method: Method, steps: int, counted: int | None = None) -> int:
     return int(steps) * method.evals + int(method.fsal)
 
 
-def _nonfinite(t, y, args, **kwargs):
-    leaves = jax.tree_util.tree_leaves(y)
-    return jnp.logical_not(
-        jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in leaves]))
-    )
-
-
 class _Counter:
     """Evaluations reported from inside a compiled run. One instance for the
     process: it is a static argument, hashed by identity, so reusing it reuses the
@@ -119,19 +112,6 @@ def _terms(scene, solver, counter=None):
     return diffrax.ODETerm(wrap(f))
 
 
-def _fixed_tolerances(solver, dtype):
-    """As pj.simulate does: an implicit solver at fixed steps takes Newton
-    tolerances of the dtype."""
-    if not isinstance(solver, diffrax.AbstractImplicitSolver):
-        return solver
-    tol = float(jnp.finfo(dtype).eps) ** 0.5
-    return eqx.tree_at(
-        lambda s: (s.root_finder.rtol, s.root_finder.atol, s.root_finder.norm),
-        solver,
-        (tol, tol, optx.max_norm),
-    )
-
-
 @eqx.filter_jit
 def _solve(scene, state0, t1, dt, tol, ts, solver, adaptive, max_steps, counter):
     terms = _terms(scene, solver, counter)
@@ -143,7 +123,7 @@ def _solve(scene, state0, t1, dt, tol, ts, solver, adaptive, max_steps, counter)
         controller = diffrax.PIDController(rtol=tol, atol=tol)
     else:
         controller = diffrax.ConstantStepSize()
-        solver = _fixed_tolerances(solver, state0.q.dtype)
+        solver = _with_tolerances(solver, diffrax.ConstantStepSize(), state0.q.dtype)
     sol = diffrax.diffeqsolve(
         terms,
         solver,
