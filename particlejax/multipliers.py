@@ -294,7 +294,10 @@ class Auto(MultiplierSolver):
     scene (`resolve`); traced indices fall back to the size rule.
     """
 
-    dense_max: int = eqx.field(static=True, default=256)
+    # Measured crossover (RK4 on pj.scenes.cloth, float64, this 2-core CPU): Dense
+    # is faster at m = 90 rows (0.50 against 0.97 ms per step), CG at m = 150
+    # (1.9 against 2.7 ms).
+    dense_max: int = eqx.field(static=True, default=128)
 
     def choose(self, constraints, mass, n: int, d: int) -> MultiplierSolver:
         if tridiagonal_ok(constraints, mass, d) is True:
