@@ -23,11 +23,6 @@ def finite_mass(mass):
     return jnp.where(finite, mass, 0.0)
 
 
-def inverse_mass(mass):
-    """w = 1/m, with w = 0 for m = inf (IEEE gives that, and its derivative is 0)."""
-    return 1.0 / mass
-
-
 class Fn(eqx.Module):
     """A user's plain function held as a static field, so a module holding it stays a
     valid argument of `jax.jit`. An `eqx.Module` callable is kept as it is instead,

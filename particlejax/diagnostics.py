@@ -75,14 +75,16 @@ def violation(scene: Scene, x: State | Trajectory) -> tuple[Array, Array]:
 
 
 def project(scene: Scene, state: State, *, iterations: int = 20) -> State:
-    """The nearest state on the constraint manifold, in the mass-weighted norm.
+    """A nearby state on the constraint manifold, moved in the mass-weighted norm.
 
     Positions: Gauss-Newton steps q <- q - W J^T (J W J^T)^+ C, which move each
     particle in proportion to 1/m (immovable ones stay), `iterations` times
     (quadratic convergence: a handful reach working precision).
+    Each step is the mass-weighted least change for the linearised constraints, so
+    the result is close to, not exactly, the nearest point of C = 0.
     Velocities: v <- v - W J^T (J W J^T)^+ J v removes the part that breaks J v = 0,
-    again the mass-weighted nearest. The solve is the scene's own, least-squares
-    where constraints are redundant.
+    the mass-weighted nearest velocity with J v = 0. The solve is the scene's own,
+    least-squares where constraints are redundant.
     """
     if not scene.constraints:
         return state

@@ -193,9 +193,28 @@ class MultiplierSolver(eqx.Module):
 
     @abc.abstractmethod
     def solve(
-        self, jac: Jacobian, w: Float[Array, " n"], b: Float[Array, " m"], lam0=None
+        self, jac: Jacobian, w: Float[Array, " n"], b: Float[Array, " m"]
     ) -> tuple[Float[Array, " m"], Info]:
         """lam, shape (m,), and an `Info`. w: inverse masses, shape (n,)."""
+
+
+def _direct(jac: Jacobian, w, b, operator, solver):
+    """The regularised direct solve shared by `Dense` and `Tridiagonal`.
+
+    Jacobi scaling s = diag(A)^-1/2 makes the diagonal one, so eps is relative to
+    every row however its masses compare with the others'. `operator(s, eps)` builds
+    M = s A s + eps I in the solver's format; it is factorised once and reused by
+    every refinement step.
+    """
+    s = 1 / jnp.sqrt(_scale(jac, w))
+    eps = _regularisation(b.dtype)
+    op = operator(s, eps)
+    state = solver.init(op, {})
+    # throw=False: a blown-up state must reach simulate's non-finite check, which
+    # names the time, rather than stop here inside lineax.
+    solve = lambda r: lx.linear_solve(op, r, solver, state=state, throw=False).value
+    y = _refined(solve, s * b, lambda y: eps * y)
+    return s * y, Info(jnp.array(0), jnp.array(True))
 
 
 class Dense(MultiplierSolver):
@@ -204,22 +223,15 @@ class Dense(MultiplierSolver):
     Best for small m; its cost grows as m^3.
     """
 
-    def solve(self, jac, w, b, lam0=None):
+    def solve(self, jac, w, b):
         J = jac.dense().reshape(jac.m, -1)
         A = (J * jnp.repeat(w, J.shape[1] // w.shape[0])) @ J.T
-        s = 1 / jnp.sqrt(_scale(jac, w))
-        eps = _regularisation(A.dtype)
-        # Jacobi scaling makes the diagonal one, so eps is relative to every row
-        # however its masses compare with the others'.
-        M = s[:, None] * A * s[None, :] + eps * jnp.eye(jac.m, dtype=A.dtype)
-        op = lx.MatrixLinearOperator(M, lx.positive_semidefinite_tag)
-        solver = lx.Cholesky()
-        state = solver.init(op, {})  # factorise once, solve twice
-        # throw=False: a blown-up state must reach simulate's non-finite check,
-        # which names the time, rather than stop here inside lineax.
-        solve = lambda r: lx.linear_solve(op, r, solver, state=state, throw=False).value
-        y = _refined(solve, s * b, lambda y: eps * y)
-        return s * y, Info(jnp.array(0), jnp.array(True))
+
+        def operator(s, eps):
+            M = s[:, None] * A * s[None, :] + eps * jnp.eye(jac.m, dtype=A.dtype)
+            return lx.MatrixLinearOperator(M, lx.positive_semidefinite_tag)
+
+        return _direct(jac, w, b, operator, lx.Cholesky())
 
 
 class Tridiagonal(MultiplierSolver):
@@ -229,17 +241,13 @@ class Tridiagonal(MultiplierSolver):
     any rope. `Scene` refuses it for other topologies (see `tridiagonal_ok`).
     """
 
-    def solve(self, jac, w, b, lam0=None):
-        s = 1 / jnp.sqrt(_scale(jac, w))
-        eps = _regularisation(b.dtype)
-        diag = jac.diagonal(w) * s * s + eps
-        off = superdiagonal(jac, w) * s[:-1] * s[1:]
-        op = lx.TridiagonalLinearOperator(diag, off, off)
-        solver = lx.Tridiagonal()
-        state = solver.init(op, {})
-        solve = lambda r: lx.linear_solve(op, r, solver, state=state, throw=False).value
-        y = _refined(solve, s * b, lambda y: eps * y)
-        return s * y, Info(jnp.array(0), jnp.array(True))
+    def solve(self, jac, w, b):
+        def operator(s, eps):
+            diag = jac.diagonal(w) * s * s + eps
+            off = superdiagonal(jac, w) * s[:-1] * s[1:]
+            return lx.TridiagonalLinearOperator(diag, off, off)
+
+        return _direct(jac, w, b, operator, lx.Tridiagonal())
 
 
 def rows_by_particle(constraints, n: int, d: int):
@@ -305,10 +313,10 @@ class Auto(MultiplierSolver):
         m = sum(block.size(n, d) for block in constraints)
         return Dense() if m <= self.dense_max else CG()
 
-    def solve(self, jac, w, b, lam0=None):
+    def solve(self, jac, w, b):
         # Reached only under a trace that could not resolve the structure.
         solver = Dense() if jac.m <= self.dense_max else CG()
-        return solver.solve(jac, w, b, lam0)
+        return solver.solve(jac, w, b)
 
 
 class CG(MultiplierSolver):
@@ -346,7 +354,7 @@ class CG(MultiplierSolver):
         ):
             raise ValueError(f"CG.max_steps: must be an int > 0, got {self.max_steps}")
 
-    def solve(self, jac, w, b, lam0=None):
+    def solve(self, jac, w, b):
         D = _scale(jac, w)
         eps = _regularisation(b.dtype)
 
@@ -367,22 +375,20 @@ class CG(MultiplierSolver):
             lx.positive_semidefinite_tag,
         )
 
-        def solve(r, y0=None):
+        def solve(r):
             # lineax tests every row against atol + rtol |r_i|; solving for r / max|r|
             # makes atol relative to the largest row, so rows with r_i = 0 do not
             # demand the impossible (and the solver's fields stay constants).
             scale = jnp.max(jnp.abs(r), initial=0.0)
             scale = jnp.where(scale > 0, scale, 1.0)
             options = {"preconditioner": preconditioner}
-            if y0 is not None:
-                options["y0"] = jax.lax.stop_gradient(y0 / scale)
             # throw=False: a singular system with b outside the range of A (a taut
             # row of rods under a transverse load) cannot meet the tolerance, yet
             # its iterate gives the least-squares accelerations; Info says so.
             sol = lx.linear_solve(op, r / scale, solver, options=options, throw=False)
             return sol.value * scale, sol
 
-        x1, first = solve(b, lam0)
+        x1, first = solve(b)
         dx, refine = solve(eps * D * x1)
         steps = first.stats["num_steps"] + refine.stats["num_steps"]
         ok = (first.result == lx.RESULTS.successful) & (

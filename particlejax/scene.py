@@ -9,7 +9,6 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from . import _checks
-from ._util import inverse_mass
 from .constraints import Constraint, OnCircle, OnSurface, Pin, Rod
 from .forces import Force
 from .multipliers import Auto, Baumgarte, MultiplierSolver, Tridiagonal, tridiagonal_ok
@@ -85,7 +84,8 @@ class Scene(eqx.Module):
     @property
     def inverse_mass(self) -> Float[Array, " n"]:
         """w = 1/m, shape (n,); 0 for immovable particles."""
-        return inverse_mass(self.mass)
+        # IEEE gives 1/inf = 0, and the derivative there is 0 too (no double where).
+        return 1.0 / self.mass
 
     def check(self, d: int) -> None:
         """Validate every block against n particles in d dimensions (ValueError)."""

@@ -99,9 +99,10 @@ class Trajectory(eqx.Module):
     v: velocities, shape (T, n, d).
     status: how the rollout ended; None for trajectories built by hand.
 
-    Rows after a failure hold `inf` (time included); `valid` marks the finite rows
-    and `completed()` drops the rest. A batch of trajectories has a leading axis on
-    every field.
+    After a failure, the row of the failing step may hold a non-finite state at a
+    finite time and later rows hold `inf`; `valid` marks the finite rows and
+    `completed()` keeps the rows before the first bad one. A batch of trajectories
+    has a leading axis on every field.
     """
 
     t: Float[Array, "*b T"]
