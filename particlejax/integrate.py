@@ -2,9 +2,10 @@
 
     Scene + State -> VectorField -> diffrax.diffeqsolve -> Trajectory (+ Status)
 
-`RK4` is the one solver written here, as a Butcher tableau: diffrax has no classic
-fourth-order Runge-Kutta. Everything else (Euler, Midpoint, Heun, Tsit5, Dopri8 with
-a PIDController, Kvaerno5, ...) is diffrax's own and goes through the same call.
+`RK4` is the one solver written here (diffrax has no classic fourth-order
+Runge-Kutta): its four stages, written out. Everything else (Euler, Midpoint, Heun,
+Tsit5, Dopri8 with a PIDController, Kvaerno5, ...) is diffrax's own and goes through
+the same call.
 """
 
 from __future__ import annotations
@@ -24,7 +25,16 @@ from . import _checks
 from .dynamics import applied_force, vector_field
 from .multipliers import linearize
 from .scene import Scene
-from .state import MAX_STEPS, NONFINITE, OK, SOLVER_FAILED, State, Status, Trajectory
+from .state import (
+    MAX_STEPS,
+    NONFINITE,
+    OK,
+    SOLVER_FAILED,
+    State,
+    Status,
+    Trajectory,
+    in_range,
+)
 
 _rk4_tableau = diffrax.ButcherTableau(
     c=np.array([0.5, 0.5, 1.0]),
@@ -34,20 +44,46 @@ _rk4_tableau = diffrax.ButcherTableau(
 )
 
 
-class RK4(diffrax.AbstractERK):
+class RK4(diffrax.AbstractSolver):
     """Classic fourth-order Runge-Kutta, 4 stages, for fixed steps.
 
+    The four stages are written out (the Butcher tableau is `RK4.tableau`): diffrax's
+    generic Runge-Kutta runs its stages in an inner loop, which costs more than the
+    vector field of a small scene (8-link chain: 9.0 us against 4.6 us per step).
     It has no embedded error estimate, so it does not drive an adaptive step-size
     controller. Dense output is third-order Hermite.
     """
 
     tableau: ClassVar[diffrax.ButcherTableau] = _rk4_tableau
+    term_structure: ClassVar = diffrax.AbstractTerm
     interpolation_cls: ClassVar[Callable[..., diffrax.AbstractLocalInterpolation]] = (
-        diffrax.ThirdOrderHermitePolynomialInterpolation.from_k
+        diffrax.ThirdOrderHermitePolynomialInterpolation
     )
 
     def order(self, terms):
         return 4
+
+    def init(self, terms, t0, t1, y0, args):
+        return None
+
+    def step(self, terms, t0, t1, y0, args, solver_state, made_jump):
+        del solver_state, made_jump
+        h = terms.contr(t0, t1)
+        half = t0 + 0.5 * (t1 - t0)
+        axpy = lambda a, k: jax.tree.map(lambda y, k: y + a * k, y0, k)
+        k1 = terms.vf_prod(t0, y0, args, h)
+        k2 = terms.vf_prod(half, axpy(0.5, k1), args, h)
+        k3 = terms.vf_prod(half, axpy(0.5, k2), args, h)
+        k4 = terms.vf_prod(t1, axpy(1.0, k3), args, h)
+        y1 = jax.tree.map(
+            lambda y, a, b, c, d: y + (a + 2 * (b + c) + d) / 6, y0, k1, k2, k3, k4
+        )
+        # As diffrax's Runge-Kutta: Hermite data from the first and last stages.
+        dense_info = dict(y0=y0, y1=y1, k0=k1, k1=k4)
+        return y1, None, dense_info, None, diffrax.RESULTS.successful
+
+    def func(self, terms, t0, y0, args):
+        return terms.vf(t0, y0, args)
 
 
 class SimulationError(RuntimeError):
@@ -131,10 +167,14 @@ def _check_separable(scene: Scene, state: State) -> None:
 
 
 def _nonfinite(t, y, args, **kwargs):
+    """True once the state is non-finite or out of range (`pj.state.in_range`).
+
+    Stopping before any inf or NaN is formed keeps the reverse pass of a blown-up
+    rollout finite: lineax's tangent solves raise on a NaN cotangent (an L-BFGS line
+    search that probes an unstable point would otherwise crash a fit).
+    """
     leaves = jax.tree_util.tree_leaves(y)
-    return jnp.logical_not(
-        jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in leaves]))
-    )
+    return jnp.any(jnp.stack([jnp.any(~in_range(x)) for x in leaves]))
 
 
 def _with_tolerances(solver, controller, dtype):
@@ -226,7 +266,8 @@ def _rollout(
 def _message(status: Status, dt: float) -> str:
     t, steps, code = float(status.t), int(status.steps), int(status.code)
     what = {
-        NONFINITE: f"the state became non-finite (NaN or inf) at t = {t:.6g} "
+        NONFINITE: f"the state became non-finite (NaN, inf or beyond the "
+        f"dtype's max**(1/3)) at t = {t:.6g} "
         f"(step {steps}): the integration blew up. Try a smaller dt than {dt:g} or "
         "an implicit solver such as diffrax.Kvaerno5()",
         MAX_STEPS: f"the solver took max_steps = {steps} steps and stopped at "
@@ -336,6 +377,14 @@ def simulate(
         if stepsize_controller is None
         else stepsize_controller
     )
+    if isinstance(controller, diffrax.PIDController) and isinstance(
+        solver, (RK4, diffrax.Euler, diffrax.SemiImplicitEuler)
+    ):
+        raise ValueError(
+            f"stepsize_controller: {type(solver).__name__}() has no embedded error "
+            "estimate, so it cannot adapt its step; use diffrax.Tsit5() or "
+            "diffrax.Dopri8() with a PIDController, or fixed steps"
+        )
     solver = _with_tolerances(solver, controller, state0.q.dtype)
     fixed = isinstance(controller, diffrax.ConstantStepSize)
     span = t1 - t0

@@ -91,6 +91,14 @@ class Status(eqx.Module):
         return REASONS[int(self.code)]
 
 
+def in_range(x):
+    """Elementwise: finite and below max**(1/3) of the dtype (5.6e102 in float64,
+    7.0e12 in float32), beyond which products of state values overflow. A rollout
+    stops at the first state out of range (reported as non-finite), before any inf
+    or NaN is formed, which keeps the reverse pass of a blown-up rollout finite."""
+    return jnp.abs(x) <= jnp.finfo(x.dtype).max ** (1 / 3)
+
+
 class Trajectory(eqx.Module):
     """States saved along a rollout.
 
@@ -112,8 +120,8 @@ class Trajectory(eqx.Module):
 
     @property
     def valid(self):
-        """Rows whose time and state are finite, shape (T,)."""
-        finite = jnp.isfinite(self.q).all(axis=(-1, -2)) & jnp.isfinite(self.v).all(
+        """Rows whose time is finite and state in range (`in_range`), shape (T,)."""
+        finite = in_range(self.q).all(axis=(-1, -2)) & in_range(self.v).all(
             axis=(-1, -2)
         )
         return finite & jnp.isfinite(self.t)

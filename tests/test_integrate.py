@@ -2,6 +2,7 @@
 (float64)."""
 
 import diffrax
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -175,6 +176,61 @@ def test_constrained_blow_up_is_reported_not_raised_inside_the_solve():
     scene, state0 = pj.scenes.chain(4)
     with pytest.raises(pj.SimulationError, match="non-finite"):
         pj.simulate(scene, state0, 200.0, 0.5, solver=diffrax.Euler())
+
+
+def test_gradient_through_a_blown_up_rollout_does_not_raise():
+    # A line search may probe a parameter at which the rollout blows up: its loss is
+    # inf, and its gradient must come back (finite or not), not crash inside
+    # lineax's tangent solves. The rollout stops before any inf or NaN is formed.
+    scene, state0 = pj.scenes.chain(4)
+
+    def loss(g):
+        s = eqx.tree_at(lambda s: s.forces[0].g, scene, g)
+        traj = pj.simulate(s, state0, 200.0, 0.5, solver=diffrax.Euler(), throw=False)
+        rows = traj.completed()
+        return jnp.sum(rows.q[-1] ** 2), traj.status.code
+
+    (value, code), grad = jax.value_and_grad(loss, has_aux=True)(
+        jnp.array([0.0, -9.81])
+    )
+    assert int(code) == pj.state.NONFINITE
+    assert np.isfinite(float(value)) and grad.shape == (2,)
+
+
+class _TableauRK4(diffrax.AbstractERK):
+    tableau = pj.RK4.tableau
+    interpolation_cls = diffrax.ThirdOrderHermitePolynomialInterpolation.from_k
+
+
+def test_rk4_matches_diffrax_runge_kutta_of_its_tableau_without_a_stage_loop():
+    # float64 (conftest). The written-out stages against diffrax's generic explicit
+    # Runge-Kutta of the same Butcher tableau, on a constrained scene, including the
+    # dense output; and the step has no inner loop (the stage loop cost 2x per step
+    # on an 8-link chain).
+    scene, state0 = pj.scenes.double_pendulum()
+    ts = jnp.linspace(0.0, 0.5, 7)
+    run = lambda solver: pj.simulate(scene, state0, 0.5, 0.01, solver=solver)
+    ours, ref = run(pj.RK4()), run(_TableauRK4())
+    np.testing.assert_allclose(ours.q, ref.q, rtol=0, atol=1e-13)
+    term = diffrax.ODETerm(pj.vector_field(scene, 2))
+    dense = lambda solver: (
+        diffrax.diffeqsolve(
+            term, solver, 0.0, 0.5, 0.01, state0, saveat=diffrax.SaveAt(ts=ts)
+        ).ys.q
+    )
+    np.testing.assert_allclose(dense(pj.RK4()), dense(_TableauRK4()), atol=1e-13)
+    step = lambda y: pj.RK4().step(term, 0.0, 0.01, y, None, None, False)[0]
+    prims = {e.primitive.name for e in jax.make_jaxpr(step)(state0).eqns}
+    assert "while" not in prims and "scan" not in prims, prims
+    with pytest.raises(ValueError, match="stepsize_controller.*error estimate"):
+        pj.simulate(
+            scene,
+            state0,
+            0.1,
+            0.01,
+            solver=pj.RK4(),
+            stepsize_controller=diffrax.PIDController(rtol=1e-6, atol=1e-6),
+        )
 
 
 def test_state_off_the_manifold_is_refused_and_project_fixes_it():
