@@ -294,6 +294,135 @@ def tridiagonal_ok(constraints, mass, d: int) -> bool | None:
     return bool(np.all((hi - lo)[touched] <= 1) and np.all(count[touched] <= 2))
 
 
+class Pattern(eqx.Module):
+    """The sparsity of A = J W J^T, found once (NumPy) from the particle indices of
+    `LocalConstraint` blocks, in ELL form: row a of A has K entries, each the
+    product over one shared particle p of two Jacobian entries,
+
+        A[a, nbr[a, t]] += w[part[a, t]] G[left[a, t]] . G[right[a, t]],
+
+    with G the Jacobian entries of every block flattened to shape (nnz, d). A CG
+    iteration is then one gather and a sum, O(m K), with no scatter (scatter-adds
+    cost several times more on a CPU).
+
+    links: (m - 1,) whether rows a and a + 1 lie in one chain run (rows coupled only
+    to their neighbours in the run); the tridiagonal part of A over those runs is a
+    block-diagonal part of A, so it is positive definite and makes CG's
+    preconditioner (exact for a chain, line relaxation for a cloth's rows and
+    columns).
+    """
+
+    nbr: Int[Array, "m K"]
+    left: Int[Array, "m K"]
+    right: Int[Array, "m K"]
+    part: Int[Array, "m K"]
+    valid: Bool[Array, "m K"]
+    diagonal: Bool[Array, "m K"]
+    upper: Bool[Array, "m K"]
+
+    def values(self, jac: Jacobian, w) -> Float[Array, "m K"]:
+        """The K entries of every row of A at this linearisation."""
+        d = jac.rows[0].G.shape[-1]
+        G = jnp.concatenate([r.G.reshape(-1, d) for r in jac.rows])
+        products = jnp.sum(G[self.left] * G[self.right], axis=-1)
+        return jnp.where(self.valid, w[self.part] * products, 0.0)
+
+
+# Rows of A with more entries than this (a hub particle many rows share) make the
+# ELL form wasteful: such scenes keep the matrix-free J (W (J^T x)) products.
+PATTERN_MAX_WIDTH = 64
+
+_pattern_cache: dict = {}
+
+
+def sparsity(constraints, mass, n: int, d: int) -> Pattern | None:
+    """The `Pattern` of A for these blocks, or None when it cannot be found (traced
+    indices, or a block on the general path, whose rows touch every particle)."""
+    blocks = [c for c in constraints if c.size(n, d) > 0]
+    if not blocks or not all(isinstance(c, LocalConstraint) for c in blocks):
+        return None
+    with jax.ensure_compile_time_eval():
+        index = [_checks.values(c.particles()) for c in blocks]
+        mass = _checks.values(mass)
+    if any(i is None for i in index):
+        return None
+    fixed = np.zeros(n, bool) if mass is None else ~np.isfinite(mass)
+    key = (
+        d,
+        fixed.tobytes(),
+        tuple(
+            (c.size(n, d), i.shape, i.tobytes())
+            for c, i in zip(blocks, index, strict=True)
+        ),
+    )
+    if key not in _pattern_cache:
+        if len(_pattern_cache) > 32:
+            _pattern_cache.clear()
+        _pattern_cache[key] = _build_pattern(blocks, index, fixed, n, d)
+    return _pattern_cache[key]
+
+
+def _build_pattern(blocks, index, fixed, n, d):
+    rows, particles, start = [], [], 0
+    for block, idx in zip(blocks, index, strict=True):
+        m = block.size(n, d)
+        idx = np.repeat(idx, m // len(idx), axis=0)  # as LocalConstraint.linearize
+        rows.append(np.broadcast_to(start + np.arange(m)[:, None], idx.shape).ravel())
+        particles.append(idx.ravel())
+        start += m
+    m = start
+    row, particle = np.concatenate(rows), np.concatenate(particles)
+    entry = np.arange(row.size)
+    keep = ~fixed[particle]  # an immovable particle adds nothing to A
+    row, particle, entry = row[keep], particle[keep], entry[keep]
+    # Every pair of entries that share a particle is one term of A.
+    order = np.argsort(particle, kind="stable")
+    row, particle, entry = row[order], particle[order], entry[order]
+    count = np.bincount(particle, minlength=n)
+    first = np.cumsum(count) - count
+    rep = count[particle]
+    a = np.repeat(np.arange(row.size), rep)
+    b = first[particle[a]] + np.arange(a.size) - np.repeat(np.cumsum(rep) - rep, rep)
+    pa, pb = row[a], row[b]
+    # ELL layout: the terms of row a side by side.
+    order = np.argsort(pa, kind="stable")
+    a, b, pa, pb = a[order], b[order], pa[order], pb[order]
+    width = np.bincount(pa, minlength=m)
+    K = max(int(width.max(initial=0)), 1)
+    if K > PATTERN_MAX_WIDTH:
+        return None
+    slot = np.arange(pa.size) - np.repeat(np.cumsum(width) - width, width)
+    full = lambda fill: np.full((m, K), fill, dtype=np.int32)
+    nbr, left, right, part = (
+        np.repeat(np.arange(m, dtype=np.int32)[:, None], K, 1),
+        full(0),
+        full(0),
+        full(0),
+    )
+    valid = np.zeros((m, K), bool)
+    nbr[pa, slot], left[pa, slot], right[pa, slot] = pb, entry[a], entry[b]
+    part[pa, slot], valid[pa, slot] = particle[a], True
+    diagonal = valid & (nbr == np.arange(m)[:, None])
+    upper = valid & (nbr == np.arange(m)[:, None] + 1)
+    # Chain runs, greedily: row c joins the run of row c - 1 when they couple and c
+    # couples with no earlier row of the run.
+    coupled = upper.any(axis=1)[:-1]
+    far = np.where(valid & (nbr < np.arange(m)[:, None] - 1), nbr, -1).max(axis=1)
+    links = np.zeros(max(m - 1, 0), bool)
+    run = 0
+    for c, (joins, back) in enumerate(
+        zip(coupled.tolist(), far[1:].tolist(), strict=True), 1
+    ):
+        if joins and back < run:
+            links[c - 1] = True
+        else:
+            run = c
+    upper[:-1] &= links[:, None]
+    upper[-1] = False
+    as_jnp = lambda x: jnp.asarray(x)
+    return Pattern(*map(as_jnp, (nbr, left, right, part, valid, diagonal, upper)))
+
+
 class Auto(MultiplierSolver):
     """Picks a solver by the scene's structure and size: `Tridiagonal` when the
     rows form a chain, `Dense` for up to `dense_max` rows, `CG` beyond.
@@ -311,7 +440,9 @@ class Auto(MultiplierSolver):
         if tridiagonal_ok(constraints, mass, d) is True:
             return Tridiagonal()
         m = sum(block.size(n, d) for block in constraints)
-        return Dense() if m <= self.dense_max else CG()
+        if m <= self.dense_max:
+            return Dense()
+        return CG().prepared(constraints, mass, n, d)
 
     def solve(self, jac, w, b):
         # Reached only under a trace that could not resolve the structure.
@@ -325,16 +456,26 @@ class CG(MultiplierSolver):
     iteration. Reverse mode goes through lineax's implicit differentiation, not
     through the iterations.
 
+    With a `Pattern` (attached by `Scene.resolved` for library blocks) each
+    iteration is a gather over the sparse rows of A and the preconditioner is the
+    tridiagonal solve of A's chain runs (exact for a rope, a line relaxation over a
+    cloth's rows and columns); without one, J (W (J^T x)) and Jacobi.
+
     rtol, atol: stopping tolerances, each relative to the largest entry of the
     right-hand side; None means eps**(5/8) of the dtype (about 1.6e-10 in
     float64, 4.8e-5 in float32).
     max_steps: iteration cap per solve; None means 10 m. Reaching it does not
     raise: `Info.converged` (see `pj.solve_info`) reports it.
+    sparse: False keeps the matrix-free products and Jacobi even where a
+    `Pattern` could be found.
+    pattern: attached by `prepared`; leave it None.
     """
 
     rtol: float | None = eqx.field(static=True, default=None)
     atol: float | None = eqx.field(static=True, default=None)
     max_steps: int | None = eqx.field(static=True, default=None)
+    sparse: bool = eqx.field(static=True, default=True)
+    pattern: Pattern | None = None
 
     def __check_init__(self):
         for name in ("rtol", "atol"):
@@ -354,34 +495,74 @@ class CG(MultiplierSolver):
         ):
             raise ValueError(f"CG.max_steps: must be an int > 0, got {self.max_steps}")
 
-    def solve(self, jac, w, b):
-        D = _scale(jac, w)
-        eps = _regularisation(b.dtype)
+    def prepared(self, constraints, mass, n: int, d: int) -> CG:
+        """This CG with the sparsity `Pattern` of A attached when it can be found
+        (library blocks with concrete indices); `Scene.resolved` calls it."""
+        if self.pattern is not None or not self.sparse:
+            return self
+        pattern = sparsity(constraints, mass, n, d)
+        if pattern is None:
+            return self
+        return eqx.tree_at(
+            lambda s: s.pattern, self, pattern, is_leaf=lambda x: x is None
+        )
 
-        def matvec(x):
-            return jac.mv(w[:, None] * jac.rmv(x)) + eps * D * x
+    def solve(self, jac, w, b):
+        eps = _regularisation(b.dtype)
+        struct = jax.ShapeDtypeStruct(b.shape, b.dtype)
+        if self.pattern is None:
+            # Matrix-free: J (W (J^T x)), a scatter and a gather per iteration.
+            D = _scale(jac, w)
+            product = lambda x: jac.mv(w[:, None] * jac.rmv(x))
+            # It shapes the iterations, not the answer: no gradient through it.
+            preconditioner = lx.DiagonalLinearOperator(
+                jax.lax.stop_gradient(1 / ((1 + eps) * D))
+            )
+        else:
+            pattern = self.pattern
+            A = pattern.values(jac, w)
+            diag = jnp.sum(jnp.where(pattern.diagonal, A, 0.0), axis=1)
+            D = jnp.where(diag > 0, diag, 1.0)
+            product = lambda x: jnp.sum(A * x[pattern.nbr], axis=1)
+            # The chain runs of A (tridiagonal, positive definite) + eps D.
+            upper = jnp.sum(jnp.where(pattern.upper, A, 0.0), axis=1)[:-1]
+            zero = jnp.zeros(1, b.dtype)
+            lower, main, upper = jax.lax.stop_gradient(
+                (
+                    jnp.concatenate([zero, upper]),
+                    (1 + eps) * D,
+                    jnp.concatenate([upper, zero]),
+                )
+            )
+            preconditioner = lx.FunctionLinearOperator(
+                lambda r: jax.lax.linalg.tridiagonal_solve(
+                    lower, main, upper, r[:, None]
+                )[:, 0],
+                struct,
+            )
 
         op = lx.FunctionLinearOperator(
-            matvec, jax.ShapeDtypeStruct(b.shape, b.dtype), lx.positive_semidefinite_tag
+            lambda x: product(x) + eps * D * x, struct, lx.positive_semidefinite_tag
         )
         # eps^(5/8); tighter stalls at round-off on ill-conditioned cloths.
         tol = float(jnp.finfo(b.dtype).eps) ** 0.625
         rtol = tol if self.rtol is None else self.rtol
         atol = rtol if self.atol is None else self.atol
         solver = lx.CG(rtol=rtol, atol=atol, max_steps=self.max_steps)
-        preconditioner = lx.TaggedLinearOperator(
-            # It shapes the iterations, not the answer: no gradient through it.
-            lx.DiagonalLinearOperator(jax.lax.stop_gradient(1 / ((1 + eps) * D))),
-            lx.positive_semidefinite_tag,
-        )
+        options = {
+            "preconditioner": lx.TaggedLinearOperator(
+                preconditioner, lx.positive_semidefinite_tag
+            )
+        }
+        # lineax tests the residual against atol + rtol |r|; solving for r / max|b|
+        # makes atol relative to the largest entry of b, so rows with b_i = 0 do
+        # not demand the impossible, and the refinement step (whose right-hand side
+        # is ~eps smaller) is solved to the same absolute residual as the first
+        # solve, not to a relative one it would spend as many iterations on.
+        scale = jnp.max(jnp.abs(b), initial=0.0)
+        scale = jnp.where(scale > 0, scale, 1.0)
 
         def solve(r):
-            # lineax tests every row against atol + rtol |r_i|; solving for r / max|r|
-            # makes atol relative to the largest row, so rows with r_i = 0 do not
-            # demand the impossible (and the solver's fields stay constants).
-            scale = jnp.max(jnp.abs(r), initial=0.0)
-            scale = jnp.where(scale > 0, scale, 1.0)
-            options = {"preconditioner": preconditioner}
             # throw=False: a singular system with b outside the range of A (a taut
             # row of rods under a transverse load) cannot meet the tolerance, yet
             # its iterate gives the least-squares accelerations; Info says so.

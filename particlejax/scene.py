@@ -11,7 +11,14 @@ from jaxtyping import Array, Float
 from . import _checks
 from .constraints import Constraint, OnCircle, OnSurface, Pin, Rod
 from .forces import Force
-from .multipliers import Auto, Baumgarte, MultiplierSolver, Tridiagonal, tridiagonal_ok
+from .multipliers import (
+    CG,
+    Auto,
+    Baumgarte,
+    MultiplierSolver,
+    Tridiagonal,
+    tridiagonal_ok,
+)
 from .state import State
 
 
@@ -101,10 +108,15 @@ class Scene(eqx.Module):
             )
 
     def resolved(self, d: int) -> Scene:
-        """This scene with `Auto` replaced by the solver it picks for dimension d."""
-        if not isinstance(self.solver, Auto):
+        """This scene with `Auto` replaced by the solver it picks for dimension d,
+        and a `CG` given the sparsity pattern of its multiplier system."""
+        solver = self.solver
+        if isinstance(solver, Auto):
+            solver = solver.choose(self.constraints, self.mass, self.n, d)
+        elif isinstance(solver, CG):
+            solver = solver.prepared(self.constraints, self.mass, self.n, d)
+        if solver is self.solver:
             return self
-        solver = self.solver.choose(self.constraints, self.mass, self.n, d)
         return eqx.tree_at(lambda s: s.solver, self, solver)
 
     def check_state(self, state: State) -> None:

@@ -149,11 +149,13 @@ def _check_positive(name: str, value) -> float:
 def grid_edges(rows: int, cols: int, *, diagonals: bool = False):
     """Index pairs (i, j), each shape (e,), of a rows x cols grid whose particle
     (r, c) has index r * cols + c: horizontal and vertical neighbours, plus both
-    diagonals of every cell when `diagonals`. Built with NumPy, no Python loop."""
+    diagonals of every cell when `diagonals`. Edges are listed row by row, then
+    column by column, so each line of edges is a run of consecutive rows (what CG's
+    chain preconditioner uses). Built with NumPy, no Python loop."""
     index = np.arange(rows * cols).reshape(rows, cols)
     pairs = [
         (index[:, :-1], index[:, 1:]),  # along a row
-        (index[:-1, :], index[1:, :]),  # down a column
+        (index[:-1, :].T, index[1:, :].T),  # down a column, column by column
     ]
     if diagonals:
         pairs += [(index[:-1, :-1], index[1:, 1:]), (index[:-1, 1:], index[1:, :-1])]

@@ -194,3 +194,94 @@ def test_cloth_step_compiles_to_the_same_program_at_any_size():
         return len(jax.make_jaxpr(step)(pj.State(q)).jaxpr.eqns)
 
     assert equations(4) == equations(100)
+
+
+def _mixed_scene():
+    """A 2D cloth with pins, a bead on a circle, and a rod to an immovable anchor:
+    every library block, mixed sizes of element, an immovable particle."""
+    scene, q = cloth(4, 5, pj.CG())
+    n = scene.n
+    mass = jnp.concatenate([scene.mass, jnp.array([2.0, jnp.inf])])
+    q = jnp.concatenate([q, jnp.array([[0.3, 0.4], [0.3, 0.9]])])
+    constraints = scene.constraints + (
+        pj.OnCircle([n], [0.0, 0.0], 0.5),
+        pj.Rod([n], [n + 1], 0.5),
+    )
+    return pj.Scene(mass, scene.forces, constraints, solver=pj.CG()), q
+
+
+def test_sparsity_pattern_gives_the_dense_system_and_positive_chain_blocks():
+    # float64. The ELL rows of A against J W J^T from the dense Jacobian, and the
+    # chain runs CG preconditions with: A restricted to a run is tridiagonal (so
+    # the preconditioner is a principal block of A, positive definite).
+    scene, q = _mixed_scene()
+    rng = np.random.default_rng(5)
+    q = q + 0.01 * jnp.asarray(rng.normal(size=q.shape))
+    v = jnp.asarray(rng.normal(size=q.shape))
+    solver = scene.resolved(2).solver
+    pattern = solver.pattern
+    assert pattern is not None
+    jac = pj.multipliers.linearize(scene.constraints, q, v)
+    w = scene.inverse_mass
+    J = np.asarray(jac.dense()).reshape(jac.m, -1)
+    A = (J * np.repeat(np.asarray(w), 2)) @ J.T
+    vals = np.asarray(pattern.values(jac, w))
+    assembled = np.zeros_like(A)
+    np.add.at(
+        assembled,
+        (np.repeat(np.arange(jac.m), vals.shape[1]), np.asarray(pattern.nbr).ravel()),
+        vals.ravel(),
+    )
+    np.testing.assert_allclose(assembled, A, rtol=0, atol=1e-13)
+    upper = np.asarray(pattern.upper)
+    links = upper[:-1].any(axis=1)
+    assert links.sum() >= 4 * 3  # the rows of rods along each of the 4 rows chain
+    starts = np.flatnonzero(np.concatenate([[True], ~links]))
+    for s, e in zip(starts, np.concatenate([starts[1:], [jac.m]]), strict=True):
+        block = A[s:e, s:e]
+        np.testing.assert_array_equal(np.triu(block, 2), 0.0)
+    P = np.diag(np.diag(A)) + np.diag(np.where(links, np.diag(A, 1), 0.0), 1)
+    P = P + np.triu(P, 1).T
+    scale = np.where(np.diag(A) > 0, np.diag(A), 1.0)
+    assert np.linalg.eigvalsh(P + 1e-8 * np.diag(scale)).min() > 0
+
+
+def test_cg_preconditioned_by_chain_runs_takes_fewer_iterations():
+    # A deterministic proxy for speed: iterations of one solve on a swinging 3D
+    # cloth, with the sparse rows and chain preconditioner against the
+    # matrix-free Jacobi one, both agreeing with each other.
+    scene, state0 = pj.scenes.cloth(8, 8, solver=pj.CG())
+    state = pj.simulate(scene, state0, 0.2, 1e-3, save_every=200).state()
+    jac = pj.multipliers.linearize(scene.constraints, state.q, state.v)
+    w = scene.inverse_mass
+    Q = pj.dynamics.applied_force(scene, 0.0, state)
+    b = pj.multipliers.rhs(jac, w, Q, scene.feedback)
+    plain = pj.CG()
+    chains = plain.prepared(scene.constraints, scene.mass, scene.n, 3)
+    solve = jax.jit(lambda solver, jac, b: solver.solve(jac, w, b))
+    lam_plain, info_plain = solve(plain, jac, b)
+    lam, info = solve(chains, jac, b)
+    assert bool(info.converged) and bool(info_plain.converged)
+    assert int(info.iterations) * 2 <= int(info_plain.iterations), (
+        int(info.iterations),
+        int(info_plain.iterations),
+    )
+    np.testing.assert_allclose(jac.rmv(lam), jac.rmv(lam_plain), atol=1e-7)
+
+
+def test_cg_on_a_chain_converges_at_once_with_the_chain_preconditioner():
+    scene, state0 = pj.scenes.chain(50, solver=pj.CG())
+    state = pj.State(state0.q, jnp.ones_like(state0.q).at[0].set(0.0))
+    state = pj.project(scene, state)
+    info = pj.solve_info(scene, 0.0, state)
+    assert bool(info.converged) and int(info.iterations) <= 4  # two solves
+
+
+def test_sparse_cg_step_compiles_to_the_same_program_at_any_size():
+    def equations(n):
+        scene, q = cloth(n, n, pj.CG())
+        assert scene.resolved(2).solver.pattern is not None
+        step = lambda s: pj.vector_field(scene, 2)(0.0, s)
+        return len(jax.make_jaxpr(step)(pj.State(q)).jaxpr.eqns)
+
+    assert equations(4) == equations(100)

@@ -34,11 +34,14 @@ def _setup():
     return jax, pj
 
 
-def _time_rollout(pj, jax, scene, state0, steps, repeats):
-    """(compile seconds, median seconds per step) of `steps` RK4 steps."""
+def _time_rollout(pj, jax, scene, state0, steps, repeats, last=None):
+    """(compile seconds, median seconds per step) of `steps` RK4 steps; `last`, a
+    list, receives the final state."""
 
     def run():
         traj = pj.simulate(scene, state0, steps * DT, DT, save_every=steps)
+        if last is not None:
+            last[:] = [traj.state()]
         return jax.block_until_ready(traj.q)
 
     start = time.perf_counter()
@@ -189,19 +192,38 @@ def cloths(jax, pj, quick, repeats, log, sizes=None):
     rows = []
     for size in sizes:
         row = {"system": "cloth", "N": size * size}
-        for name, solver in {"Dense": pj.Dense(), "CG": pj.CG()}.items():
-            if name == "Dense" and size > 10:
-                row[name] = None  # (m, m) with m ~ 2 size^2: use CG
+        solvers = {
+            "Dense": pj.Dense(),
+            "CG": pj.CG(),  # sparse rows of A, chain-run preconditioner
+            "CG_matrix_free": pj.CG(sparse=False),  # J (W J^T x), Jacobi
+        }
+        for name, solver in solvers.items():
+            if (name == "Dense" and size > 10) or (
+                name == "CG_matrix_free" and size > 32
+            ):
+                row[name] = None  # (m, m) with m ~ 2 size^2; hours at 100 x 100
                 continue
             scene, state0 = pj.scenes.cloth(size, size, solver=solver)
             steps = max(_steps_for(size * size * 2, quick) // 4, 5)
-            compile_s, per_step = _time_rollout(pj, jax, scene, state0, steps, repeats)
+            last = []
+            compile_s, per_step = _time_rollout(
+                pj, jax, scene, state0, steps, repeats, last
+            )
             row[name], row[f"{name}_compile_s"] = per_step, compile_s
-            if name == "CG":
-                row["CG_iterations"] = int(pj.solve_info(scene, 0.0, state0).iterations)
+            row["steps"] = steps
+            if name.startswith("CG"):
+                # At the end of the run: the cloth at rest needs far fewer.
+                info = pj.solve_info(scene, 0.0, last[0])
+                row[f"{name}_iterations"] = int(info.iterations)
             log(
-                f"cloth {size}x{size} {name:5s} {per_step * 1e3:9.3f} ms/step  "
+                f"cloth {size}x{size} {name:14s} {per_step * 1e3:9.3f} ms/step  "
                 f"compile {compile_s:.2f} s"
+                + (
+                    f"  CG iterations per evaluation (both solves) "
+                    f"{row[name + '_iterations']}"
+                    if name.startswith("CG")
+                    else ""
+                )
             )
         rows.append(row)
     return rows
