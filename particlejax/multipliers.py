@@ -333,6 +333,38 @@ class Pattern(eqx.Module):
 PATTERN_MAX_WIDTH = 64
 
 _pattern_cache: dict = {}
+_choice_cache: dict = {}
+
+
+def _cached(cache: dict, key, make):
+    if key is None:
+        return make()
+    if key not in cache:
+        if len(cache) > 64:
+            cache.clear()
+        cache[key] = make()
+    return cache[key]
+
+
+def structure_key(constraints, mass, d: int):
+    """What the solver's choice and the sparsity depend on, hashable: each block's
+    type, particle indices and parameter shapes, which particles are immovable, d.
+    None when an index is traced or a block is on the general path. (It spares
+    `simulate` the structure analysis on every call: 8-link chain, 1.3 -> 0.9 ms
+    per call.)"""
+    with jax.ensure_compile_time_eval():
+        mass = _checks.values(mass)
+        parts = []
+        for c in constraints:
+            if not isinstance(c, LocalConstraint):
+                return None
+            index = _checks.values(c.particles())
+            if index is None:
+                return None
+            shapes = tuple(np.shape(x) for x in jax.tree_util.tree_leaves(c.params()))
+            parts.append((type(c), index.shape, index.tobytes(), shapes))
+    movable = "traced" if mass is None else np.isfinite(mass).tobytes()
+    return d, movable, tuple(parts)
 
 
 def sparsity(constraints, mass, n: int, d: int) -> Pattern | None:
@@ -341,25 +373,16 @@ def sparsity(constraints, mass, n: int, d: int) -> Pattern | None:
     blocks = [c for c in constraints if c.size(n, d) > 0]
     if not blocks or not all(isinstance(c, LocalConstraint) for c in blocks):
         return None
-    with jax.ensure_compile_time_eval():
-        index = [_checks.values(c.particles()) for c in blocks]
-        mass = _checks.values(mass)
-    if any(i is None for i in index):
+    key = structure_key(blocks, mass, d)
+    if key is None:
         return None
+    with jax.ensure_compile_time_eval():
+        index = [np.asarray(c.particles()) for c in blocks]
+        mass = _checks.values(mass)
     fixed = np.zeros(n, bool) if mass is None else ~np.isfinite(mass)
-    key = (
-        d,
-        fixed.tobytes(),
-        tuple(
-            (c.size(n, d), i.shape, i.tobytes())
-            for c, i in zip(blocks, index, strict=True)
-        ),
+    return _cached(
+        _pattern_cache, key, lambda: _build_pattern(blocks, index, fixed, n, d)
     )
-    if key not in _pattern_cache:
-        if len(_pattern_cache) > 32:
-            _pattern_cache.clear()
-        _pattern_cache[key] = _build_pattern(blocks, index, fixed, n, d)
-    return _pattern_cache[key]
 
 
 def _build_pattern(blocks, index, fixed, n, d):
@@ -431,12 +454,19 @@ class Auto(MultiplierSolver):
     scene (`resolve`); traced indices fall back to the size rule.
     """
 
-    # Measured crossover (RK4 on pj.scenes.cloth, float64, this 2-core CPU): Dense
-    # is faster at m = 90 rows (0.50 against 0.97 ms per step), CG at m = 150
-    # (1.9 against 2.7 ms).
-    dense_max: int = eqx.field(static=True, default=128)
+    # Measured crossover with the sparse CG (RK4 on pj.scenes.cloth, float64, this
+    # 2-core CPU, ms per step): m = 46 rows Dense 0.13, CG 0.32; m = 90 Dense 0.55,
+    # CG 0.52; m = 118 Dense 0.99, CG 0.65.
+    dense_max: int = eqx.field(static=True, default=90)
 
     def choose(self, constraints, mass, n: int, d: int) -> MultiplierSolver:
+        key = structure_key(constraints, mass, d)
+        key = None if key is None else (self.dense_max, key)
+        return _cached(
+            _choice_cache, key, lambda: self._choose(constraints, mass, n, d)
+        )
+
+    def _choose(self, constraints, mass, n, d):
         if tridiagonal_ok(constraints, mass, d) is True:
             return Tridiagonal()
         m = sum(block.size(n, d) for block in constraints)
