@@ -34,12 +34,12 @@ def _setup():
     return jax, pj
 
 
-def _time_rollout(pj, jax, scene, state0, steps, repeats, last=None):
+def _time_rollout(pj, jax, scene, state0, steps, repeats, last=None, **options):
     """(compile seconds, median seconds per step) of `steps` RK4 steps; `last`, a
     list, receives the final state."""
 
     def run():
-        traj = pj.simulate(scene, state0, steps * DT, DT, save_every=steps)
+        traj = pj.simulate(scene, state0, steps * DT, DT, save_every=steps, **options)
         if last is not None:
             last[:] = [traj.state()]
         return jax.block_until_ready(traj.q)
@@ -204,15 +204,23 @@ def cloths(jax, pj, quick, repeats, log, sizes=None):
                 row[name] = None  # (m, m) with m ~ 2 size^2; hours at 100 x 100
                 continue
             scene, state0 = pj.scenes.cloth(size, size, solver=solver)
+            # Timed from a swinging state: at rest CG needs a fraction of the
+            # iterations (32x32: 8 against 75 at t = 0.5 s). The 100x100 cloth
+            # blows up at t = 0.078 s at this dt, so it starts from t = 0.05 s.
+            row["from_t"] = warm = 0.5 if size <= 32 else 0.05
+            if not quick:
+                state0 = pj.simulate(
+                    scene, state0, warm, DT, save_every=round(warm / DT)
+                ).state()
             steps = max(_steps_for(size * size * 2, quick) // 4, 5)
             last = []
             compile_s, per_step = _time_rollout(
-                pj, jax, scene, state0, steps, repeats, last
+                pj, jax, scene, state0, steps, repeats, last, manifold_tol=np.inf
             )
             row[name], row[f"{name}_compile_s"] = per_step, compile_s
             row["steps"] = steps
             if name.startswith("CG"):
-                # At the end of the run: the cloth at rest needs far fewer.
+                # At the end of the timed run.
                 info = pj.solve_info(scene, 0.0, last[0])
                 row[f"{name}_iterations"] = int(info.iterations)
             log(
