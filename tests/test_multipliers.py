@@ -285,3 +285,34 @@ def test_sparse_cg_step_compiles_to_the_same_program_at_any_size():
         return len(jax.make_jaxpr(step)(pj.State(q)).jaxpr.eqns)
 
     assert equations(4) == equations(100)
+
+
+def test_cached_structure_tells_scenes_apart():
+    # Scenes of one shape but other indices or other immovable particles must not
+    # share a cached Auto choice or sparsity pattern.
+    scene, q = cloth(4, 4, pj.CG())
+    rod = scene.constraints[0]
+    swapped = pj.Rod(rod.j, rod.i, rod.length)  # same rods, ends swapped
+    shuffled = pj.Rod(rod.i[::-1], rod.j[::-1], rod.length[::-1])
+    heavy = scene.mass.at[5].set(jnp.inf)
+    keys = {
+        pj.multipliers.structure_key(blocks, mass, 2)
+        for blocks, mass in [
+            (scene.constraints, scene.mass),
+            ((swapped, scene.constraints[1]), scene.mass),
+            ((shuffled, scene.constraints[1]), scene.mass),
+            (scene.constraints, heavy),
+        ]
+    }
+    assert len(keys) == 4 and None not in keys
+    rng = np.random.default_rng(6)
+    q = q + 0.01 * jnp.asarray(rng.normal(size=q.shape))
+    v = jnp.asarray(rng.normal(size=q.shape))
+    for blocks in [(shuffled, scene.constraints[1]), scene.constraints]:
+        s = pj.Scene(scene.mass, scene.forces, blocks, solver=pj.CG())
+        pattern = s.resolved(2).solver.pattern
+        jac = pj.multipliers.linearize(s.constraints, q, v)
+        x = jnp.asarray(rng.normal(size=jac.m))
+        A_x = jnp.sum(pattern.values(jac, s.inverse_mass) * x[pattern.nbr], axis=1)
+        exact = jac.mv(s.inverse_mass[:, None] * jac.rmv(x))
+        np.testing.assert_allclose(A_x, exact, rtol=0, atol=1e-12)
