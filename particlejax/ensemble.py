@@ -36,6 +36,20 @@ def _batch_size(states: State, values) -> int:
     return sizes.pop()
 
 
+@eqx.filter_jit
+def _batched(scene, states, values, vary, batched_states, t1, dt, options):
+    """The vmapped rollouts, compiled once per scene structure, batch shape, t1, dt
+    and options (a closure made per call would compile on every call: 1 s each for
+    1024 8-link chains)."""
+
+    def one(state, value):
+        member = scene if vary is None else eqx.tree_at(vary, scene, value)
+        return simulate(member, state, t1, dt, throw=False, **options)
+
+    axes = (0 if batched_states else None, None if values is None else 0)
+    return jax.vmap(one, in_axes=axes)(states, values)
+
+
 def ensemble(
     scene: Scene,
     states: State,
@@ -92,16 +106,15 @@ def ensemble(
         lambda x: jax.device_put(x, sharding), tree
     )
 
-    def one(state, value):
-        member = scene if vary is None else eqx.tree_at(vary, scene, value)
-        return simulate(member, state, t1, dt, throw=False, **simulate_options)
-
-    run = jax.vmap(
-        one, in_axes=(0 if batched_states else None, None if values is None else 0)
-    )
-    traj = eqx.filter_jit(run)(
+    traj = _batched(
+        scene,
         put(states) if batched_states else states,
         None if values is None else put(values),
+        vary,
+        batched_states,
+        t1,
+        dt,
+        simulate_options,
     )
     if pad:
         traj = jax.tree_util.tree_map(lambda x: x[:b], traj)

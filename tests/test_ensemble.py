@@ -95,3 +95,22 @@ def test_sharded_ensemble_equals_single_device_and_lives_on_four_devices():
     assert result["shape"] == [6, 5, 4, 2]
     assert result["diff"] <= 1e-13
     assert result["output_devices"] == 4
+
+
+def test_repeated_calls_compile_once(monkeypatch):
+    # A deterministic proxy for the per-call cost: the rollout is traced once for
+    # two calls of one structure and shape (a closure per call traced every time:
+    # 1 s per call for 1024 8-link chains).
+    ens = sys.modules["particlejax.ensemble"]
+
+    traces = []
+    real = ens.simulate
+    monkeypatch.setattr(
+        ens, "simulate", lambda *a, **k: traces.append(1) or real(*a, **k)
+    )
+    scene, s0 = pj.scenes.chain(2)
+    states = pj.State(jnp.stack([s0.q, s0.q]), jnp.stack([s0.v, s0.v + 0.0]))
+    first = pj.ensemble(scene, states, 0.01, 1e-3)
+    again = pj.ensemble(scene, pj.State(states.q, states.v), 0.01, 1e-3)
+    assert len(traces) == 1
+    np.testing.assert_array_equal(first.q, again.q)
