@@ -302,14 +302,15 @@ class Pattern(eqx.Module):
         A[a, nbr[a, t]] += w[part[a, t]] G[left[a, t]] . G[right[a, t]],
 
     with G the Jacobian entries of every block flattened to shape (nnz, d). A CG
-    iteration is then one gather and a sum, O(m K), with no scatter (scatter-adds
-    cost several times more on a CPU).
+    iteration is then one gather and a sum, O(m K), with no scatter: 24 against
+    44 us for J (W (J^T x)) on a 32x32 cloth (m = 1990, K = 8) on this CPU.
 
-    links: (m - 1,) whether rows a and a + 1 lie in one chain run (rows coupled only
-    to their neighbours in the run); the tridiagonal part of A over those runs is a
-    block-diagonal part of A, so it is positive definite and makes CG's
-    preconditioner (exact for a chain, line relaxation for a cloth's rows and
-    columns).
+    All fields have shape (m, K); padding has valid = False. diagonal marks the
+    entries of A[a, a]; upper those of A[a, a + 1] where rows a and a + 1 lie in
+    one chain run (a maximal run of rows each coupled only to its neighbours in
+    the run). The tridiagonal part of A over the runs is then block diagonal with
+    principal blocks of A, so positive definite: CG's preconditioner (exact for a
+    chain, a line relaxation over a cloth's rows and columns).
     """
 
     nbr: Int[Array, "m K"]
@@ -350,7 +351,7 @@ def structure_key(constraints, mass, d: int):
     """What the solver's choice and the sparsity depend on, hashable: each block's
     type, particle indices and parameter shapes, which particles are immovable, d.
     None when an index is traced or a block is on the general path. (It spares
-    `simulate` the structure analysis on every call: 8-link chain, 1.3 -> 0.9 ms
+    `simulate` the structure analysis on every call: 8-link chain, 1.32 -> 1.2 ms
     per call.)"""
     with jax.ensure_compile_time_eval():
         mass = _checks.values(mass)
