@@ -49,7 +49,8 @@ class RK4(diffrax.AbstractSolver):
 
     The four stages are written out (the Butcher tableau is `RK4.tableau`): diffrax's
     generic Runge-Kutta runs its stages in an inner loop, which costs more than the
-    vector field of a small scene (8-link chain: 9.0 us against 4.6 us per step).
+    vector field of a small scene (8-link chain in pj.simulate: 10.5 against 5.6 us
+    per step).
     It has no embedded error estimate, so it does not drive an adaptive step-size
     controller. Dense output is third-order Hermite.
     """
