@@ -378,24 +378,16 @@ def sparsity(constraints, mass, n: int, d: int) -> Pattern | None:
     if key is None:
         return None
     with jax.ensure_compile_time_eval():
-        index = [np.asarray(c.particles()) for c in blocks]
         mass = _checks.values(mass)
     fixed = np.zeros(n, bool) if mass is None else ~np.isfinite(mass)
-    return _cached(
-        _pattern_cache, key, lambda: _build_pattern(blocks, index, fixed, n, d)
-    )
+    return _cached(_pattern_cache, key, lambda: _build_pattern(blocks, fixed, n, d))
 
 
-def _build_pattern(blocks, index, fixed, n, d):
-    rows, particles, start = [], [], 0
-    for block, idx in zip(blocks, index, strict=True):
-        m = block.size(n, d)
-        idx = np.repeat(idx, m // len(idx), axis=0)  # as LocalConstraint.linearize
-        rows.append(np.broadcast_to(start + np.arange(m)[:, None], idx.shape).ravel())
-        particles.append(idx.ravel())
-        start += m
-    m = start
-    row, particle = np.concatenate(rows), np.concatenate(particles)
+def _build_pattern(blocks, fixed, n, d):
+    # The (row, particle) pair of every Jacobian entry, in the order of
+    # Jacobian's flattened G.
+    row, particle = rows_by_particle(blocks, n, d)
+    m = sum(block.size(n, d) for block in blocks)
     entry = np.arange(row.size)
     keep = ~fixed[particle]  # an immovable particle adds nothing to A
     row, particle, entry = row[keep], particle[keep], entry[keep]
