@@ -145,7 +145,8 @@ def chains(jax, pj, quick, repeats, log):
         for name, solver in solvers.items():
             if (name == "Dense" and n > 128) or (name == "CG" and n > 1024):
                 # Dense assembles (m, m) (seconds per step at 1024 links); CG on a
-                # chain needs O(N) iterations: the tridiagonal solve is the one to use.
+                # chain is 2.7x the tridiagonal solve at 1024 links (4 iterations,
+                # each a gather plus the same tridiagonal solve): skipped beyond.
                 row[name] = None
                 continue
             import equinox as eqx
