@@ -95,7 +95,7 @@ def project(scene: Scene, state: State, *, iterations: int = 20) -> State:
 @eqx.filter_jit
 def _project(scene: Scene, state: State, iterations: int) -> State:
     w = scene.inverse_mass
-    solver = scene.solver
+    solver = scene.multipliers
 
     def correction(q, u, residual):
         jac = linearize(scene.constraints, q, u)

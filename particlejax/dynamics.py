@@ -33,7 +33,7 @@ def _solve(scene: Scene, t, state: State):
     if jac.m == 0:  # blocks of no rows: nothing to solve
         return free
     w = scene.inverse_mass
-    lam, info = scene.solver.solve(jac, w, rhs(jac, w, Q, scene.feedback))
+    lam, info = scene.multipliers.solve(jac, w, rhs(jac, w, Q, scene.feedback))
     return Q, jac.rmv(lam), info
 
 

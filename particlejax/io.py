@@ -147,7 +147,7 @@ def _scene_arrays(scene: Scene) -> tuple[dict, dict[str, np.ndarray]]:
         "forces": [type(f).__name__ for f in scene.forces],
         "constraints": [type(c).__name__ for c in scene.constraints],
         "feedback": type(scene.feedback).__name__,
-        "solver": type(scene.solver).__name__,
+        "solver": type(scene.multipliers).__name__,
     }
     return {"blocks": blocks, "structure": str(treedef), "leaves": leaves}, arrays
 

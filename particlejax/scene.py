@@ -3,6 +3,8 @@ the multiplier system is solved."""
 
 from __future__ import annotations
 
+import warnings
+
 import equinox as eqx
 import jax
 import numpy as np
@@ -44,9 +46,11 @@ class Scene(eqx.Module):
     forces: a sequence of `Force` blocks; their sum is Q.
     constraints: a sequence of `Constraint` blocks; stacked, they are C(q) = 0.
     feedback: Baumgarte gains that pull drift back to C = 0.
-    solver: how the multiplier system is solved: `pj.Auto()` (the default: the
-    tridiagonal solve for chains, Dense for small systems, CG for large ones),
-    `pj.Dense()`, `pj.CG()` or `pj.Tridiagonal()`.
+    multipliers: how the multiplier system is solved: `pj.Auto()` (the default:
+    the tridiagonal solve for chains, Dense for small systems, CG for large ones),
+    `pj.Dense()`, `pj.CG()`, `pj.Tridiagonal()` or any `pj.MultiplierSolver`.
+    (`solver=` is the old name of `multipliers=`; it still works, with a
+    DeprecationWarning, and will go in a later release.)
 
     The dimension d is the state's own (2 or 3); `check(d)` validates the blocks
     against it and runs whenever a state first meets the scene.
@@ -56,7 +60,7 @@ class Scene(eqx.Module):
     forces: tuple[Force, ...]
     constraints: tuple[Constraint, ...]
     feedback: Baumgarte
-    solver: MultiplierSolver
+    multipliers: MultiplierSolver
 
     def __init__(
         self,
@@ -64,20 +68,34 @@ class Scene(eqx.Module):
         forces=(),
         constraints=(),
         feedback: Baumgarte | None = None,
+        multipliers: MultiplierSolver | None = None,
+        *,
         solver: MultiplierSolver | None = None,
     ):
+        if solver is not None:
+            if multipliers is not None:
+                raise TypeError(
+                    "Scene: pass multipliers= only (solver= is its old name)"
+                )
+            warnings.warn(
+                "Scene(solver=...) is deprecated: the multiplier solve is now "
+                "Scene(multipliers=...); the ODE solver is pj.simulate's solver=",
+                DeprecationWarning,
+                stacklevel=2,
+            )
+            multipliers = solver
         self.mass = _checks.as_float("mass", mass, ndim=1, finite=False)
         _checks.check_positive("mass", self.mass, allow_inf=True)
         self.forces = _blocks("forces", forces, Force)
         self.constraints = _blocks("constraints", constraints, Constraint)
         self.feedback = Baumgarte() if feedback is None else feedback
-        self.solver = Auto() if solver is None else solver
+        self.multipliers = Auto() if multipliers is None else multipliers
         if not isinstance(self.feedback, Baumgarte):
             raise TypeError(f"feedback: expected pj.Baumgarte, got {self.feedback!r}")
-        if not isinstance(self.solver, MultiplierSolver):
+        if not isinstance(self.multipliers, MultiplierSolver):
             raise TypeError(
-                f"solver: expected pj.Dense() or pj.CG(), got {self.solver!r} "
-                "(the ODE solver is an argument of pj.simulate)"
+                "multipliers: expected a pj.MultiplierSolver such as pj.Auto(), "
+                f"pj.Dense() or pj.CG(), got {self.multipliers!r}"
             )
         for block in self.forces + self.constraints:
             block.check(self.n)  # indices now; the dimension when a state arrives
@@ -89,6 +107,16 @@ class Scene(eqx.Module):
         return self.mass.shape[0]
 
     @property
+    def solver(self) -> MultiplierSolver:
+        """Deprecated: the old name of `multipliers`."""
+        warnings.warn(
+            "Scene.solver is deprecated: use Scene.multipliers",
+            DeprecationWarning,
+            stacklevel=2,
+        )
+        return self.multipliers
+
+    @property
     def inverse_mass(self) -> Float[Array, " n"]:
         """w = 1/m, shape (n,); 0 for immovable particles."""
         # IEEE gives 1/inf = 0, and the derivative there is 0 too (no double where).
@@ -98,11 +126,11 @@ class Scene(eqx.Module):
         """Validate every block against n particles in d dimensions (ValueError)."""
         for block in self.forces + self.constraints:
             block.check(self.n, d)
-        if isinstance(self.solver, Tridiagonal) and (
+        if isinstance(self.multipliers, Tridiagonal) and (
             tridiagonal_ok(self.constraints, self.mass, d) is False
         ):
             raise ValueError(
-                "solver: pj.Tridiagonal() needs rows that couple only to their "
+                "multipliers: pj.Tridiagonal() needs rows that couple only to their "
                 "neighbours (a chain of rods listed in order); use pj.Auto(), "
                 "pj.Dense() or pj.CG()"
             )
@@ -110,14 +138,14 @@ class Scene(eqx.Module):
     def resolved(self, d: int) -> Scene:
         """This scene with `Auto` replaced by the solver it picks for dimension d,
         and a `CG` given the sparsity pattern of its multiplier system."""
-        solver = self.solver
+        solver = self.multipliers
         if isinstance(solver, Auto):
             solver = solver.choose(self.constraints, self.mass, self.n, d)
         elif isinstance(solver, CG):
             solver = solver.prepared(self.constraints, self.mass, self.n, d)
-        if solver is self.solver:
+        if solver is self.multipliers:
             return self
-        return eqx.tree_at(lambda s: s.solver, self, solver)
+        return eqx.tree_at(lambda s: s.multipliers, self, solver)
 
     def check_state(self, state: State) -> None:
         """Shapes of `state` must fit the scene: q, v of shape (n, d), d = 2 or 3."""

@@ -10,6 +10,7 @@ traced function.
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Callable
 
 import equinox as eqx
@@ -59,6 +60,20 @@ def pendulum(
     return scene, State(q)
 
 
+def _multipliers(multipliers, solver):
+    """The catalog's `multipliers=`, taking the deprecated `solver=` too."""
+    if solver is None:
+        return multipliers
+    if multipliers is not None:
+        raise TypeError("pass multipliers= only (solver= is its old name)")
+    warnings.warn(
+        "solver= is deprecated for the multiplier solve: use multipliers=",
+        DeprecationWarning,
+        stacklevel=3,
+    )
+    return solver
+
+
 def chain(
     n: int = 8,
     length: float = 1.0,
@@ -66,6 +81,7 @@ def chain(
     mass: float = 1.0,
     *,
     angle: float = np.pi / 2,
+    multipliers: MultiplierSolver | None = None,
     solver: MultiplierSolver | None = None,
 ):
     """n point masses hanging from an immovable pivot by n rods of `length`, released
@@ -77,7 +93,12 @@ def chain(
     q = length * jnp.arange(n + 1, dtype=float)[:, None] * direction
     masses = jnp.concatenate([jnp.array([jnp.inf]), jnp.full(n, float(mass))])
     rods = Rod(jnp.arange(n), jnp.arange(1, n + 1), length)
-    scene = Scene(masses, [Gravity([0.0, -g])], [rods], solver=solver)
+    scene = Scene(
+        masses,
+        [Gravity([0.0, -g])],
+        [rods],
+        multipliers=_multipliers(multipliers, solver),
+    )
     return scene, State(q)
 
 
@@ -176,6 +197,7 @@ def cloth(
     ks: float = 2000.0,
     kd: float = 0.2,
     drag: float = 0.0,
+    multipliers: MultiplierSolver | None = None,
     solver: MultiplierSolver | None = None,
 ):
     """A square-meshed cloth in 3D, pinned at the two corners of its first row and
@@ -192,7 +214,8 @@ def cloth(
     pins cannot sag at all (the rods' Jacobian rows turn parallel and the
     multiplier system singular), so rods need bend > 0.
     mass: the total mass, shared equally. drag: a viscous Drag coefficient (0: none).
-    solver: the multiplier solve; default pj.Auto() (CG for big cloths).
+    multipliers: the multiplier solve; default pj.Auto() (CG for big cloths).
+    (solver= is its old name: deprecated.)
     Returns (scene, state0), q of shape (rows * cols, 3).
     """
     rows = _check_count("rows", rows, 2)
@@ -230,7 +253,9 @@ def cloth(
     else:
         i, j = grid_edges(rows, cols, diagonals=True)
         forces.append(Springs(i, j, np.linalg.norm(q[i] - q[j], axis=-1), ks, kd))
-    scene = Scene(masses, forces, constraints, solver=solver)
+    scene = Scene(
+        masses, forces, constraints, multipliers=_multipliers(multipliers, solver)
+    )
     return scene, State(jnp.asarray(q))
 
 

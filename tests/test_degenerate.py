@@ -22,7 +22,7 @@ constraint_force = eqx.filter_jit(pj.constraint_force)
 
 
 def _with(scene: pj.Scene, solver) -> pj.Scene:
-    return pj.Scene(scene.mass, scene.forces, scene.constraints, solver=solver)
+    return pj.Scene(scene.mass, scene.forces, scene.constraints, multipliers=solver)
 
 
 def _least_squares_acceleration(scene: pj.Scene, state: pj.State) -> np.ndarray:
@@ -60,7 +60,7 @@ def test_braced_square_is_a_rigid_body(solver):
     omega = 2.0
     v = omega * jnp.stack([-(q[:, 1] - c[1]), q[:, 0] - c[0]], axis=1)
     rods = pj.Rod([0, 1, 2, 3, 0, 1], [1, 2, 3, 0, 2, 3], [1, 1, 1, 1, 2**0.5, 2**0.5])
-    scene = pj.Scene(jnp.ones(4), [pj.Gravity([0.0, -G])], [rods], solver=solver)
+    scene = pj.Scene(jnp.ones(4), [pj.Gravity([0.0, -G])], [rods], multipliers=solver)
     a = accel(scene, 0.0, pj.State(q, v))
     expected = jnp.array([0.0, -G]) - omega**2 * (q - c)
     np.testing.assert_allclose(a, expected, atol=1e-9)
@@ -88,7 +88,7 @@ def test_over_determined_triangle_holds_its_load(solver):
         m,
         [pj.Gravity([0.0, -G])],
         [pj.Pin([0, 1], q[:2]), rods],
-        solver=solver,
+        multipliers=solver,
     )
     state = pj.State(q)
     np.testing.assert_allclose(accel(scene, 0.0, state), 0.0, atol=1e-8)
@@ -143,9 +143,9 @@ def test_taut_row_of_rods(solver):
     transverse velocity b is outside the range of J W J^T; the answer is then the
     least-squares one (computed independently here), not NaN."""
     q, mass, rods = _taut_row()
-    along = pj.Scene(mass, [pj.Gravity([G, 0.0])], [rods], solver=solver)
+    along = pj.Scene(mass, [pj.Gravity([G, 0.0])], [rods], multipliers=solver)
     np.testing.assert_allclose(accel(along, 0.0, pj.State(q)), 0.0, atol=1e-8)
-    across = pj.Scene(mass, [pj.Gravity([0.0, -G])], [rods], solver=solver)
+    across = pj.Scene(mass, [pj.Gravity([0.0, -G])], [rods], multipliers=solver)
     a = accel(across, 0.0, pj.State(q))
     np.testing.assert_allclose(a[1:-1], jnp.array([[0.0, -G]] * 3), atol=1e-8)
     np.testing.assert_array_equal(np.asarray(a)[[0, -1]], 0.0)
@@ -227,7 +227,7 @@ def test_rod_between_immovable_particles(solver):
         jnp.array([jnp.inf, jnp.inf, 2.0]),
         [pj.Gravity([0.0, -G])],
         [pj.Rod([0], [1], 1.0)],
-        solver=solver,
+        multipliers=solver,
     )
     state = pj.State(q)
     a = accel(scene, 0.0, state)
@@ -320,7 +320,7 @@ def test_no_forces_dumbbell_spins_uniformly():
     q0 = jnp.array([[-0.75, 0.0], [0.25, 0.0]])  # centre of mass at 0
     omega, drift = 3.0, jnp.array([0.2, -0.1])
     v0 = omega * jnp.stack([-q0[:, 1], q0[:, 0]], axis=1) + drift
-    scene = pj.Scene(m, constraints=[pj.Rod([0], [1], 1.0)], solver=pj.CG())
+    scene = pj.Scene(m, constraints=[pj.Rod([0], [1], 1.0)], multipliers=pj.CG())
     traj = pj.simulate(scene, pj.State(q0, v0), 1.0, 5e-3, save_every=50)
     t = np.asarray(traj.t)
     rot = np.stack([np.cos(omega * t), np.sin(omega * t)], axis=1)  # (T, 2)

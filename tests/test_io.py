@@ -192,7 +192,7 @@ def _blow_up_at(T, scene, state0):
         scene.mass,
         scene.forces + (Bomb(jnp.asarray(T)),),
         scene.constraints,
-        solver=scene.solver,
+        multipliers=scene.multipliers,
     )
     with pytest.raises(pj.SimulationError, match=r"t = 2\.(49|5)"):
         pj.simulate(bomb, state0, 4.0, DT, save_every=10)

@@ -23,7 +23,7 @@ def cloth(rows, cols, solver):
         jnp.ones(rows * cols),
         [pj.Gravity([0.0, -9.81])],
         [pj.Rod(i, j, 0.1), pj.Pin(corners, pins)],
-        solver=solver,
+        multipliers=solver,
     )
     return scene, q
 
@@ -46,7 +46,7 @@ def test_dense_and_cg_agree_on_a_10x10_cloth():
 def eqx_replace_solver(scene, solver):
     import equinox as eqx
 
-    return eqx.tree_at(lambda s: s.solver, scene, solver)
+    return eqx.tree_at(lambda s: s.multipliers, scene, solver)
 
 
 def test_constraint_force_keeps_acceleration_on_the_manifold():
@@ -70,7 +70,10 @@ def test_redundant_rigid_triangle_gives_the_exact_free_fall(solver):
         [0, 1, 2, 0, 1, 2], [1, 2, 0, 1, 2, 0], jnp.concatenate([lengths, lengths])
     )
     scene = pj.Scene(
-        jnp.array([1.0, 2.0, 3.0]), [pj.Gravity([0.0, -9.81])], [rods], solver=solver
+        jnp.array([1.0, 2.0, 3.0]),
+        [pj.Gravity([0.0, -9.81])],
+        [rods],
+        multipliers=solver,
     )
     a = pj.acceleration(scene, 0.0, pj.State(q))
     np.testing.assert_allclose(a, jnp.tile(jnp.array([0.0, -9.81]), (3, 1)), atol=1e-9)
@@ -83,10 +86,10 @@ def test_redundant_spinning_triangle_keeps_its_centripetal_forces(solver):
     v = omega * jnp.stack([-q[:, 1], q[:, 0]], 1)
     side = float(np.sqrt(3))
     single = pj.Scene(
-        jnp.ones(3), [], [pj.Rod([0, 1, 2], [1, 2, 0], side)], solver=solver
+        jnp.ones(3), [], [pj.Rod([0, 1, 2], [1, 2, 0], side)], multipliers=solver
     )
     double = pj.Scene(
-        jnp.ones(3), [], [pj.Rod([0, 1, 2, 2], [1, 2, 0, 0], side)], solver=solver
+        jnp.ones(3), [], [pj.Rod([0, 1, 2, 2], [1, 2, 0, 0], side)], multipliers=solver
     )
     a1 = pj.acceleration(single, 0.0, pj.State(q, v))
     a2 = pj.acceleration(double, 0.0, pj.State(q, v))
@@ -116,7 +119,7 @@ def test_taut_row_under_transverse_load_gives_least_squares_accelerations(solver
         jnp.ones(4),
         [pj.Gravity([0.0, -9.81])],
         [pj.Rod([0, 1, 2], [1, 2, 3], 1.0), pj.Pin([0, 3], q[jnp.array([0, 3])])],
-        solver=solver,
+        multipliers=solver,
     )
     a = pj.acceleration(scene, 0.0, pj.State(q))
     assert np.all(np.isfinite(a))
@@ -151,7 +154,7 @@ def test_no_constraints_means_no_solve():
 
 def test_tridiagonal_solve_matches_dense_on_a_chain_and_auto_picks_it():
     scene, state0 = pj.scenes.chain(12)
-    assert isinstance(scene.resolved(2).solver, pj.Tridiagonal)
+    assert isinstance(scene.resolved(2).multipliers, pj.Tridiagonal)
     rng = np.random.default_rng(4)
     state = pj.project(
         scene, pj.State(state0.q, jnp.asarray(rng.normal(size=state0.q.shape)))
@@ -166,15 +169,17 @@ def test_tridiagonal_is_refused_where_rows_couple_beyond_neighbours():
     scene, q = cloth(3, 3, pj.Tridiagonal())
     with pytest.raises(ValueError, match="Tridiagonal"):
         pj.simulate(scene, pj.project(scene, pj.State(q)), 0.1, 1e-3)
-    assert isinstance(eqx_replace_solver(scene, pj.Auto()).resolved(2).solver, pj.Dense)
+    assert isinstance(
+        eqx_replace_solver(scene, pj.Auto()).resolved(2).multipliers, pj.Dense
+    )
 
 
 @pytest.mark.parametrize(
     "make",
     [
-        lambda n: pj.scenes.chain(n, solver=pj.Dense()),
-        lambda n: pj.scenes.chain(n, solver=pj.CG()),
-        lambda n: pj.scenes.chain(n, solver=pj.Tridiagonal()),
+        lambda n: pj.scenes.chain(n, multipliers=pj.Dense()),
+        lambda n: pj.scenes.chain(n, multipliers=pj.CG()),
+        lambda n: pj.scenes.chain(n, multipliers=pj.Tridiagonal()),
     ],
     ids=["chain-Dense", "chain-CG", "chain-Tridiagonal"],
 )
@@ -207,7 +212,7 @@ def _mixed_scene():
         pj.OnCircle([n], [0.0, 0.0], 0.5),
         pj.Rod([n], [n + 1], 0.5),
     )
-    return pj.Scene(mass, scene.forces, constraints, solver=pj.CG()), q
+    return pj.Scene(mass, scene.forces, constraints, multipliers=pj.CG()), q
 
 
 def test_sparsity_pattern_gives_the_dense_system_and_positive_chain_blocks():
@@ -218,7 +223,7 @@ def test_sparsity_pattern_gives_the_dense_system_and_positive_chain_blocks():
     rng = np.random.default_rng(5)
     q = q + 0.01 * jnp.asarray(rng.normal(size=q.shape))
     v = jnp.asarray(rng.normal(size=q.shape))
-    solver = scene.resolved(2).solver
+    solver = scene.resolved(2).multipliers
     pattern = solver.pattern
     assert pattern is not None
     jac = pj.multipliers.linearize(scene.constraints, q, v)
@@ -250,7 +255,7 @@ def test_cg_preconditioned_by_chain_runs_takes_fewer_iterations():
     # A deterministic proxy for speed: iterations of one solve on a swinging 3D
     # cloth, with the sparse rows and chain preconditioner against the
     # matrix-free Jacobi one, both agreeing with each other.
-    scene, state0 = pj.scenes.cloth(8, 8, solver=pj.CG())
+    scene, state0 = pj.scenes.cloth(8, 8, multipliers=pj.CG())
     state = pj.simulate(scene, state0, 0.2, 1e-3, save_every=200).state()
     jac = pj.multipliers.linearize(scene.constraints, state.q, state.v)
     w = scene.inverse_mass
@@ -270,7 +275,7 @@ def test_cg_preconditioned_by_chain_runs_takes_fewer_iterations():
 
 
 def test_cg_on_a_chain_converges_at_once_with_the_chain_preconditioner():
-    scene, state0 = pj.scenes.chain(50, solver=pj.CG())
+    scene, state0 = pj.scenes.chain(50, multipliers=pj.CG())
     state = pj.State(state0.q, jnp.ones_like(state0.q).at[0].set(0.0))
     state = pj.project(scene, state)
     info = pj.solve_info(scene, 0.0, state)
@@ -280,7 +285,7 @@ def test_cg_on_a_chain_converges_at_once_with_the_chain_preconditioner():
 def test_sparse_cg_step_compiles_to_the_same_program_at_any_size():
     def equations(n):
         scene, q = cloth(n, n, pj.CG())
-        assert scene.resolved(2).solver.pattern is not None
+        assert scene.resolved(2).multipliers.pattern is not None
         step = lambda s: pj.vector_field(scene, 2)(0.0, s)
         return len(jax.make_jaxpr(step)(pj.State(q)).jaxpr.eqns)
 
@@ -309,8 +314,8 @@ def test_cached_structure_tells_scenes_apart():
     q = q + 0.01 * jnp.asarray(rng.normal(size=q.shape))
     v = jnp.asarray(rng.normal(size=q.shape))
     for blocks in [(shuffled, scene.constraints[1]), scene.constraints]:
-        s = pj.Scene(scene.mass, scene.forces, blocks, solver=pj.CG())
-        pattern = s.resolved(2).solver.pattern
+        s = pj.Scene(scene.mass, scene.forces, blocks, multipliers=pj.CG())
+        pattern = s.resolved(2).multipliers.pattern
         jac = pj.multipliers.linearize(s.constraints, q, v)
         x = jnp.asarray(rng.normal(size=jac.m))
         A_x = jnp.sum(pattern.values(jac, s.inverse_mass) * x[pattern.nbr], axis=1)

@@ -44,7 +44,7 @@ G = [pj.Gravity([0.0, -9.81])]
         (lambda: pj.State(jnp.zeros((3, 4))), "q.*2 or 3"),
         (lambda: pj.State(jnp.zeros((3, 2)), jnp.zeros((2, 2))), "v.*shape"),
         (lambda: pj.Scene([1.0], forces=[pj.Rod([0], [0], 1.0)]), r"forces\[0\]"),
-        (lambda: pj.Scene([1.0], solver="cg"), "solver"),
+        (lambda: pj.Scene([1.0], multipliers="cg"), "multipliers"),
     ],
 )
 def test_bad_construction_raises_a_clear_error(make, match):
@@ -73,3 +73,18 @@ def test_integers_where_floats_are_expected_work():
     )
     assert scene.mass.dtype == jnp.float64
     assert scene.constraints[0].length.dtype == jnp.float64
+
+
+def test_the_old_solver_keyword_still_works_with_a_deprecation_warning():
+    """`Scene(solver=...)` and the catalog's `solver=` are the old names of
+    `multipliers=`: same scene, and a DeprecationWarning that says the new name."""
+    with pytest.warns(DeprecationWarning, match="multipliers"):
+        old = pj.Scene(jnp.ones(2), solver=pj.Dense())
+    assert isinstance(old.multipliers, pj.Dense)
+    with pytest.warns(DeprecationWarning, match="multipliers"):
+        assert isinstance(old.solver, pj.Dense)
+    with pytest.warns(DeprecationWarning, match="multipliers"):
+        scene, _ = pj.scenes.chain(3, solver=pj.CG())
+    assert isinstance(scene.multipliers, pj.CG)
+    with pytest.raises(TypeError, match="multipliers= only"):
+        pj.Scene(jnp.ones(2), multipliers=pj.Dense(), solver=pj.CG())

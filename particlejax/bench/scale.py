@@ -80,13 +80,13 @@ def cloth(pj, rows, cols, solver):
         jnp.ones(rows * cols),
         [pj.Gravity([0.0, -9.81])],
         [pj.Rod(i, j, h), pj.Pin(corners, pins)],
-        solver=pj.Dense() if rows * cols <= 1024 else solver,
+        multipliers=pj.Dense() if rows * cols <= 1024 else solver,
     )
     # Projected with the direct solve: Gauss-Newton from a grid far off C = 0.
     state0 = pj.project(scene, pj.State(jnp.asarray(q)), iterations=30)
     import equinox as eqx
 
-    return eqx.tree_at(lambda s: s.solver, scene, solver), state0
+    return eqx.tree_at(lambda s: s.multipliers, scene, solver), state0
 
 
 def mujoco_chain_step(n: int, steps: int, repeats: int):
@@ -151,7 +151,7 @@ def chains(jax, pj, quick, repeats, log):
                 continue
             import equinox as eqx
 
-            scene = eqx.tree_at(lambda s: s.solver, scene0, solver)
+            scene = eqx.tree_at(lambda s: s.multipliers, scene0, solver)
             compile_s, per_step = _time_rollout(pj, jax, scene, state0, steps, repeats)
             row[name] = per_step
             row[f"{name}_compile_s"] = compile_s
@@ -204,7 +204,7 @@ def cloths(jax, pj, quick, repeats, log, sizes=None):
             ):
                 row[name] = None  # (m, m) with m ~ 2 size^2; hours at 100 x 100
                 continue
-            scene, state0 = pj.scenes.cloth(size, size, solver=solver)
+            scene, state0 = pj.scenes.cloth(size, size, multipliers=solver)
             # Timed from a swinging state: at rest CG needs a fraction of the
             # iterations (32x32: 8 against 75 at t = 0.5 s). The 100x100 cloth
             # blows up at t = 0.078 s at this dt, so it starts from t = 0.05 s.
@@ -289,7 +289,7 @@ _MEMORY = textwrap.dedent(
     import jax
     jax.config.update("jax_enable_x64", True)
     import particlejax as pj
-    scene, state0 = pj.scenes.cloth({size}, {size}, solver=pj.CG())
+    scene, state0 = pj.scenes.cloth({size}, {size}, multipliers=pj.CG())
     start = time.perf_counter()
     traj = pj.simulate(scene, state0, {steps} * 1e-3, 1e-3, save_every=100)
     jax.block_until_ready(traj.q)
