@@ -109,10 +109,67 @@ def _number(name: str, x, *, positive=True) -> float:
     return value
 
 
+# How far (relative to dt) the step that t1 implies may be from dt: rounding of
+# float32 inputs (a few ulps), never a real difference in the step.
+STEP_RTOL = 1e-6
+
+
+def time_grid(t0: float, t1: float, dt: float) -> np.ndarray:
+    """The times of a fixed-step rollout: N + 1 evenly spaced points from t0 to t1,
+    shape (N + 1,), float64, N = (t1 - t0) / dt a whole number.
+
+    Raises ValueError naming t1 (and the nearest t1 that are whole numbers of steps)
+    when (t1 - t0) / dt is not whole within STEP_RTOL: a fixed-step method takes
+    the steps it was asked for, never a shortened last one.
+    """
+    span = t1 - t0
+    ratio = span / dt
+    steps = max(round(ratio), 1)
+    if abs(span / steps - dt) > STEP_RTOL * dt:
+        below = max(math.floor(ratio), 1)
+        options = sorted({below, below + 1})
+        nearest = " or ".join(f"t1 = {t0 + k * dt:.10g} ({k} steps)" for k in options)
+        raise ValueError(
+            f"t1: t1 - t0 = {span:.10g} is not a whole number of steps of dt = "
+            f"{dt:g} ({ratio:.6g} steps); fixed steps are taken as asked, so pass "
+            f"{nearest}, or another dt"
+        )
+    ts = t0 + (span / steps) * np.arange(steps + 1, dtype=np.float64)
+    ts[-1] = t1
+    return ts
+
+
+def _step_to_times(controller: diffrax.StepTo, t0: float, t1: float) -> np.ndarray:
+    """The times of a user's `diffrax.StepTo(ts)`: they must run from t0 to t1."""
+    ts = _checks.values(controller.ts)
+    if ts is None:
+        raise TypeError("stepsize_controller: StepTo(ts) needs concrete times")
+    ts = np.asarray(ts, dtype=np.float64)
+    if ts[0] != t0 or ts[-1] != t1 or np.any(np.diff(ts) <= 0):
+        raise ValueError(
+            f"stepsize_controller: StepTo(ts) must increase from t0 = {t0:g} to t1 "
+            f"= {t1:g}, got ts from {ts[0]:g} to {ts[-1]:g}"
+        )
+    return ts
+
+
+# A start state's violation, relative to its scale, accepted by default: what a
+# coarse fixed step leaves behind (an 8-link chain after 10 s of RK4 at dt = 1e-2:
+# |C| ~ 1e-5, |J v| ~ 2e-4 of the speed), which the Baumgarte feedback pulls back,
+# so a run continues from its own last state; a state really off (a rod a percent
+# too long, a velocity along a rod) is refused.
+MANIFOLD_RTOL = 1e-3
+
+
 def _manifold_tolerance(q, v):
+    """(tolerance on |C|, on |J v|): MANIFOLD_RTOL of the positions' extent and of
+    the speed scale (extent per unit time plus the largest speed), never below a
+    few hundred ulps of the dtype."""
     eps = jnp.finfo(q.dtype).eps
-    scale = 1 + jnp.max(jnp.abs(q), initial=0.0)
-    return 1e3 * eps * scale, 1e3 * eps * (scale + jnp.max(jnp.abs(v), initial=0.0))
+    extent = 1 + jnp.max(jnp.abs(q - jnp.mean(q, axis=0)), initial=0.0)
+    speed = extent + jnp.max(jnp.abs(v), initial=0.0)
+    rtol = jnp.maximum(MANIFOLD_RTOL, 1e3 * eps)
+    return rtol * extent, rtol * speed
 
 
 @eqx.filter_jit
@@ -182,7 +239,7 @@ def _with_tolerances(solver, controller, dtype):
     """Implicit solvers take their Newton tolerances from an adaptive controller; at
     fixed steps give them tolerances of the dtype instead."""
     if not isinstance(solver, diffrax.AbstractImplicitSolver) or not isinstance(
-        controller, diffrax.ConstantStepSize
+        controller, (diffrax.ConstantStepSize, diffrax.StepTo)
     ):
         return solver
     finder = solver.root_finder
@@ -202,7 +259,7 @@ def _rollout(
     state0,
     t0,
     t1,
-    dt,
+    dt0,
     solver,
     controller,
     save_every,
@@ -223,19 +280,19 @@ def _rollout(
     else:
         term = diffrax.ODETerm(vector_field(scene))
         y0 = state0
-    if isinstance(controller, diffrax.ConstantStepSize):
+    if isinstance(controller, diffrax.StepTo):
         # Save every k-th step itself: exact values, no interpolation.
         rows = diffrax.SubSaveAt(t0=True, steps=save_every, t1=True)
     else:
         steps = jnp.arange(n_save, dtype=jnp.result_type(float))
-        rows = diffrax.SubSaveAt(ts=jnp.minimum(t0 + dt * save_every * steps, t1))
+        rows = diffrax.SubSaveAt(ts=jnp.minimum(t0 + dt0 * save_every * steps, t1))
     saveat = diffrax.SaveAt(subs=(rows, diffrax.SubSaveAt(t1=True)))
     sol = diffrax.diffeqsolve(
         term,
         solver,
         t0,
         t1,
-        dt,
+        dt0,
         y0,
         saveat=saveat,
         stepsize_controller=controller,
@@ -283,6 +340,123 @@ def _message(status: Status, dt: float) -> str:
     )
 
 
+class _Plan(eqx.Module):
+    """What a rollout runs, checked and resolved once: the scene with its multiplier
+    solver chosen, the start state, the ODE solver and step-size controller, the
+    times (t0, t1, dt0 as arrays: a new t1 or dt of the same step count reuses the
+    compiled rollout) and the saved rows."""
+
+    scene: Scene
+    state0: State
+    times: tuple
+    solver: diffrax.AbstractSolver
+    controller: diffrax.AbstractStepSizeController
+    save_every: int = eqx.field(static=True)
+    n_save: int = eqx.field(static=True)
+    max_steps: int = eqx.field(static=True)
+
+
+def _check_int(name: str, x, *, optional=False) -> None:
+    if optional and x is None:
+        return
+    if isinstance(x, bool) or not isinstance(x, (int, np.integer)) or x < 1:
+        raise ValueError(f"{name}: must be an int >= 1, got {x!r}")
+
+
+def _check_solver(solver, controller) -> None:
+    if solver is not None and not isinstance(solver, diffrax.AbstractSolver):
+        raise TypeError(
+            f"solver: expected a diffrax solver instance such as pj.RK4() or "
+            f"diffrax.Tsit5(), got {solver!r} (the multiplier solve, pj.Dense() or "
+            "pj.CG(), is the Scene's multipliers=)"
+        )
+    if controller is not None and not isinstance(
+        controller, diffrax.AbstractStepSizeController
+    ):
+        raise TypeError(
+            "stepsize_controller: expected a diffrax step-size controller such as "
+            f"diffrax.PIDController(rtol=..., atol=...), got {controller!r}"
+        )
+    if isinstance(controller, diffrax.PIDController) and not isinstance(
+        solver, diffrax.AbstractAdaptiveSolver
+    ):
+        name = "RK4" if solver is None else type(solver).__name__
+        raise ValueError(
+            f"stepsize_controller: {name}() has no embedded error estimate, so it "
+            "cannot adapt its step; use diffrax.Tsit5() or diffrax.Dopri8() with a "
+            "PIDController, or fixed steps"
+        )
+
+
+def _plan(
+    scene,
+    state0,
+    t0,
+    t1,
+    dt,
+    *,
+    solver=None,
+    save_every=1,
+    throw=True,
+    stepsize_controller=None,
+    max_steps=None,
+    manifold_tol=None,
+) -> _Plan:
+    """Check the arguments of a rollout (ValueError or TypeError naming the one that
+    is wrong) and resolve them into a `_Plan`; shared by `simulate` and the
+    functions built on it."""
+    if not isinstance(scene, Scene):
+        raise TypeError(f"scene: expected a pj.Scene, got {type(scene).__name__}")
+    scene.check_state(state0)
+    scene = scene.resolved(state0.d)
+    t0 = _number("t0", t0, positive=False)
+    t1 = _number("t1", t1)
+    dt = _number("dt", dt)
+    if t1 <= t0:
+        raise ValueError(f"t1: must be > t0 = {t0}, got {t1}")
+    _check_int("save_every", save_every)
+    _check_int("max_steps", max_steps, optional=True)
+    if not isinstance(throw, bool):
+        raise TypeError(f"throw: expected True or False, got {throw!r}")
+    _check_solver(solver, stepsize_controller)
+    if manifold_tol is not None and manifold_tol != math.inf:  # inf: no check
+        manifold_tol = _number("manifold_tol", manifold_tol)
+    for name, x in (("state0.q", state0.q), ("state0.v", state0.v)):
+        a = _checks.values(x)
+        if a is not None and not np.all(np.isfinite(a)):
+            raise ValueError(f"{name}: must be finite, got {a}")
+    state0 = _check_on_manifold(scene, state0, manifold_tol)
+    solver = RK4() if solver is None else solver
+    if isinstance(solver, diffrax.SemiImplicitEuler):
+        _check_separable(scene, state0)
+    controller = stepsize_controller
+    # Times as arrays of the state's float type, not Python floats.
+    time = lambda x: jnp.asarray(x, dtype=jnp.result_type(float))
+    fixed = controller is None or isinstance(
+        controller, (diffrax.ConstantStepSize, diffrax.StepTo)
+    )
+    if fixed:
+        # Fixed steps on an explicit grid: exactly the steps asked for, each of
+        # dt (to rounding), and a chunk of a run is a slice of the same grid.
+        if isinstance(controller, diffrax.StepTo):
+            ts = _step_to_times(controller, t0, t1)
+        else:
+            ts = time_grid(t0, t1, dt)
+        steps = len(ts) - 1
+        controller = diffrax.StepTo(time(ts))
+        max_steps = steps if max_steps is None else max_steps
+        n_save = 1 + math.ceil(min(steps, max_steps) / save_every)
+        times = (time(t0), time(t1), None)
+    else:
+        max_steps = 100_000 if max_steps is None else max_steps
+        n_save = 1 + math.ceil((t1 - t0) / (dt * save_every) - 1e-9)
+        times = (time(t0), time(t1), time(dt))
+    solver = _with_tolerances(solver, controller, state0.q.dtype)
+    return _Plan(
+        scene, state0, times, solver, controller, int(save_every), n_save, max_steps
+    )
+
+
 def simulate(
     scene: Scene,
     state0: State,
@@ -305,6 +479,9 @@ def simulate(
     scene: the `pj.Scene`.  state0: the initial `pj.State`, q and v of shape (n, d),
     on the constraint manifold (see `pj.project`).
     t1: final time.  dt: the step (the initial step for an adaptive controller).
+    With fixed steps (the default) t1 - t0 must be a whole number of steps of dt
+    (to rounding): every step is dt, none is shortened to land on t1 (a
+    ValueError names the nearest t1 that are).
     solver: any diffrax ODE solver; default `pj.RK4()`.
     save_every: keep every k-th step (with an adaptive controller: a grid of
     spacing save_every * dt, by dense interpolation). t1 is always kept.
@@ -312,109 +489,48 @@ def simulate(
     or the solver fails; with throw=False the trajectory keeps the rows computed
     before the failure (later rows are inf) and `trajectory.status` says when and
     why it stopped.
-    stepsize_controller: default `diffrax.ConstantStepSize()`;
-    e.g. `diffrax.PIDController(rtol, atol)` with `diffrax.Tsit5()`.
+    stepsize_controller: default fixed steps of dt (`diffrax.ConstantStepSize()`);
+    `diffrax.StepTo(ts)` takes fixed steps to the times ts (t0 = ts[0], t1 =
+    ts[-1]); `diffrax.PIDController(rtol, atol)` with `diffrax.Tsit5()` adapts.
     max_steps: step cap; default: the number of fixed steps, or 100,000 adaptive.
     progress: show a tqdm progress bar (diffrax.TqdmProgressMeter).
     adjoint: diffrax adjoint for reverse mode; default checkpointed recursion
     (diffrax.RecursiveCheckpointAdjoint), which bounds memory.
-    manifold_tol: the |C| and |J v| above which state0 is refused; default a few
-    hundred ulps of the state's scale.
+    manifold_tol: the |C| and |J v| above which state0 is refused; default
+    MANIFOLD_RTOL (1e-3) of the positions' extent and of the speed scale, so the
+    last state of a run (`trajectory.state(-1)`) is a legal start while a state
+    really off C = 0 is refused; `math.inf` turns the check off.
     diffrax_options: passed on to `diffrax.diffeqsolve`.
 
     Returns a `pj.Trajectory` with t (T,), q and v (T, n, d). Usable inside
     `jax.jit`, `jax.vmap` and `jax.grad` (t0, t1, dt, save_every are then Python
     numbers closed over, since they fix the trajectory's length).
     """
-    if not isinstance(scene, Scene):
-        raise TypeError(f"scene: expected a pj.Scene, got {type(scene).__name__}")
-    scene.check_state(state0)
-    scene = scene.resolved(state0.d)
-    t0 = _number("t0", t0, positive=False)
-    t1 = _number("t1", t1)
-    dt = _number("dt", dt)
-    if t1 <= t0:
-        raise ValueError(f"t1: must be > t0 = {t0}, got {t1}")
-    if (
-        isinstance(save_every, bool)
-        or not isinstance(save_every, (int, np.integer))
-        or save_every < 1
-    ):
-        raise ValueError(f"save_every: must be an int >= 1, got {save_every!r}")
-    if not isinstance(throw, bool):
-        raise TypeError(f"throw: expected True or False, got {throw!r}")
-    if solver is not None and not isinstance(solver, diffrax.AbstractSolver):
-        raise TypeError(
-            f"solver: expected a diffrax solver instance such as pj.RK4() or "
-            f"diffrax.Tsit5(), got {solver!r} (the multiplier solve, pj.Dense() or "
-            "pj.CG(), is the Scene's solver)"
-        )
-    if stepsize_controller is not None and not isinstance(
-        stepsize_controller, diffrax.AbstractStepSizeController
-    ):
-        raise TypeError(
-            "stepsize_controller: expected a diffrax step-size controller such as "
-            f"diffrax.PIDController(rtol=..., atol=...), got {stepsize_controller!r}"
-        )
-    if max_steps is not None and (
-        isinstance(max_steps, bool)
-        or not isinstance(max_steps, (int, np.integer))
-        or max_steps < 1
-    ):
-        raise ValueError(f"max_steps: must be an int >= 1, got {max_steps!r}")
-    if manifold_tol is not None and manifold_tol != float("inf"):  # inf: no check
-        manifold_tol = _number("manifold_tol", manifold_tol)
-    for name, x in (("state0.q", state0.q), ("state0.v", state0.v)):
-        a = _checks.values(x)
-        if a is not None and not np.all(np.isfinite(a)):
-            raise ValueError(f"{name}: must be finite, got {a}")
-    state0 = _check_on_manifold(scene, state0, manifold_tol)
-
-    solver = RK4() if solver is None else solver
-    if isinstance(solver, diffrax.SemiImplicitEuler):
-        _check_separable(scene, state0)
-    controller = (
-        diffrax.ConstantStepSize()
-        if stepsize_controller is None
-        else stepsize_controller
+    plan = _plan(
+        scene,
+        state0,
+        t0,
+        t1,
+        dt,
+        solver=solver,
+        save_every=save_every,
+        throw=throw,
+        stepsize_controller=stepsize_controller,
+        max_steps=max_steps,
+        manifold_tol=manifold_tol,
     )
-    if isinstance(controller, diffrax.PIDController) and isinstance(
-        solver, (RK4, diffrax.Euler, diffrax.SemiImplicitEuler)
-    ):
-        raise ValueError(
-            f"stepsize_controller: {type(solver).__name__}() has no embedded error "
-            "estimate, so it cannot adapt its step; use diffrax.Tsit5() or "
-            "diffrax.Dopri8() with a PIDController, or fixed steps"
-        )
-    solver = _with_tolerances(solver, controller, state0.q.dtype)
-    fixed = isinstance(controller, diffrax.ConstantStepSize)
-    span = t1 - t0
-    if fixed:
-        steps = math.ceil(span / np.nextafter(dt, np.inf))  # as diffrax counts them
-        if max_steps is None:
-            max_steps = steps
-        n_save = 1 + math.ceil(min(steps, max_steps) / save_every)
-    else:
-        if max_steps is None:
-            max_steps = 100_000
-        n_save = 1 + math.ceil(span / (dt * save_every) - 1e-9)
     if adjoint is None:
         adjoint = diffrax.RecursiveCheckpointAdjoint()
     meter = diffrax.TqdmProgressMeter() if progress else diffrax.NoProgressMeter()
-    # Times as arrays, not Python floats: a new t1 or dt of the same step count
-    # reuses the compiled rollout.
-    time = lambda x: jnp.asarray(x, dtype=jnp.result_type(float))
     traj = _rollout(
-        scene,
-        state0,
-        time(t0),
-        time(t1),
-        time(dt),
-        solver,
-        controller,
-        int(save_every),
-        n_save,
-        int(max_steps),
+        plan.scene,
+        plan.state0,
+        *plan.times,
+        plan.solver,
+        plan.controller,
+        plan.save_every,
+        plan.n_save,
+        plan.max_steps,
         adjoint,
         meter,
         diffrax_options,

@@ -172,7 +172,7 @@ OTHERS = {
                 "a function": [lambda q: q[0]],
             },
             "feedback": {"tuple": (100.0, 20.0), "float": 1.0, "str": "x"},
-            "solver": {
+            "multipliers": {
                 "str": "dense",
                 "an ODE solver": diffrax.Tsit5(),
                 "a class": pj.CG,

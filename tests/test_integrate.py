@@ -299,3 +299,54 @@ def test_bad_rollout_arguments(bad, match):
     kwargs = {"t1": 1.0, "dt": 1e-2} | bad
     with pytest.raises((ValueError, TypeError), match=match):
         pj.simulate(scene, state0, **kwargs)
+
+
+def test_a_run_continues_from_its_own_last_state():
+    """Issue 11.9: the last state of a rollout is a legal start (it was refused:
+    |J v| = 1.4e-9 against a tolerance of 8e-13), also after coarse steps, and two
+    calls equal one unbroken run; a state really off C = 0 is still refused."""
+    scene, state0 = pj.scenes.chain(8)
+    first = pj.simulate(scene, state0, 1.0, 1e-3)
+    second = pj.simulate(scene, first.state(-1), 2.0, 1e-3, t0=1.0)
+    whole = pj.simulate(scene, state0, 2.0, 1e-3)
+    np.testing.assert_allclose(second.q[-1], whole.q[-1], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(second.t, whole.t[1000:], rtol=0, atol=1e-12)
+    coarse = pj.simulate(scene, state0, 10.0, 1e-2, save_every=100)
+    pj.simulate(scene, coarse.state(-1), 10.1, 1e-2, t0=10.0)
+    # A rod 1% too long, or a velocity along the rods, is not a drift.
+    stretched = pj.State(first.q[-1] * 1.01, first.v[-1])
+    with pytest.raises(ValueError, match="off the constraint manifold"):
+        pj.simulate(scene, stretched, 1.1, 1e-3, t0=1.0)
+    along = pj.State(state0.q, state0.q * 0.05)
+    with pytest.raises(ValueError, match="off the constraint manifold"):
+        pj.simulate(scene, along, 0.1, 1e-3)
+
+
+def test_fixed_steps_are_the_steps_asked_for():
+    """Issue 11.10: simulate(scene, s0, 0.35, 0.1) took steps of 0.1, 0.075,
+    0.0875, 0.0875 without a word. Fixed steps are dt each, and a t1 that is not a
+    whole number of them is refused, naming the nearest that are."""
+    scene, state0 = pj.scenes.pendulum()
+    with pytest.raises(ValueError, match=r"t1: .*t1 = 0\.3 \(3 steps\) or t1 = 0\.4"):
+        pj.simulate(scene, state0, 0.35, 0.1)
+    traj = pj.simulate(scene, state0, 0.4, 0.1)
+    np.testing.assert_allclose(np.diff(traj.t), 0.1, rtol=1e-12)
+    assert int(traj.status.steps) == 4
+    # Rounding of the inputs is not a different step: 1.0 / float32(0.002).
+    traj = pj.simulate(scene, state0, 1.0, np.float32(0.002), save_every=100)
+    assert int(traj.status.steps) == 500
+    # The same holds for the chunks of a StepTo grid: each is a slice of one run.
+    ts = pj.integrate.time_grid(0.0, 1.0, 1e-2)
+    whole = pj.simulate(scene, state0, 1.0, 1e-2)
+    head = pj.simulate(
+        scene, state0, ts[40], 1e-2, stepsize_controller=diffrax.StepTo(ts[:41])
+    )
+    tail = pj.simulate(
+        scene,
+        head.state(-1),
+        ts[-1],
+        1e-2,
+        t0=ts[40],
+        stepsize_controller=diffrax.StepTo(ts[40:]),
+    )
+    assert np.array_equal(np.asarray(tail.q), np.asarray(whole.q[40:]))
