@@ -13,6 +13,7 @@ from .constraints import (
     OnSurface,
     Pin,
     Rod,
+    Rows,
 )
 from .diagnostics import energy, kinetic_energy, potential_energy, project, violation
 from .dynamics import (
@@ -27,7 +28,16 @@ from .fit import fit
 from .forces import Drag, Force, Gravity, NBodyGravity, Potential, Springs
 from .integrate import RK4, SimulationError, simulate
 from .io import load, save, simulate_to_file
-from .multipliers import CG, Auto, Baumgarte, Dense, MultiplierSolver, Tridiagonal
+from .multipliers import (
+    CG,
+    Auto,
+    Baumgarte,
+    Dense,
+    Info,
+    Jacobian,
+    MultiplierSolver,
+    Tridiagonal,
+)
 from .scene import Scene
 from .state import State, Status, Trajectory
 
@@ -45,6 +55,8 @@ __all__ = [
     "Force",
     "Gravity",
     "Implicit",
+    "Info",
+    "Jacobian",
     "LocalConstraint",
     "MultiplierSolver",
     "NBodyGravity",
@@ -53,6 +65,7 @@ __all__ = [
     "Pin",
     "Potential",
     "Rod",
+    "Rows",
     "Scene",
     "SimulationError",
     "Springs",

@@ -69,6 +69,10 @@ class Constraint(eqx.Module):
         index = jnp.broadcast_to(jnp.arange(n), (C.shape[0], n))
         return Rows(C, Cdot, jdotv, index, G)
 
+    def dimension(self) -> int | None:
+        """The dimension d its arrays fix (pin points, circle centres), or None."""
+        return None
+
     def size(self, n: int, d: int) -> int:
         """The number of rows m for a scene of n particles in d dimensions."""
         q = jax.ShapeDtypeStruct((n, d), jnp.result_type(float))
@@ -186,6 +190,9 @@ class Pin(LocalConstraint):
     def rows_per_element(self, d):
         return d
 
+    def dimension(self):
+        return self.at.shape[-1]
+
     def particles(self):
         return self.i[:, None]
 
@@ -291,6 +298,9 @@ class OnCircle(LocalConstraint):
 
     def params(self):
         return self.center, self.radius
+
+    def dimension(self):
+        return self.center.shape[-1]
 
     def local(self, x, p):
         center, radius = p

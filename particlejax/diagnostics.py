@@ -89,13 +89,13 @@ def project(scene: Scene, state: State, *, iterations: int = 20) -> State:
     if not scene.constraints:
         return state
     scene.check_state(state)
-    return _project(scene, state, iterations)
+    return _project(scene.resolved(state.d), state, iterations)
 
 
 @eqx.filter_jit
 def _project(scene: Scene, state: State, iterations: int) -> State:
     w = scene.inverse_mass
-    solver = scene.multipliers
+    solver = scene.multipliers  # resolved by project
 
     def correction(q, u, residual):
         jac = linearize(scene.constraints, q, u)

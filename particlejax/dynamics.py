@@ -75,8 +75,29 @@ class VectorField(eqx.Module):
 
 
 def vector_field(scene: Scene, d: int | None = None) -> VectorField:
-    """The ODE of `scene` as a diffrax vector field over `pj.State`.
+    """The ODE of `scene` as a diffrax vector field over `pj.State`, with its
+    multiplier solver resolved (`Scene.resolved`) as every rollout resolves it.
 
-    d: the dimension, to let `pj.Auto()` pick its solver now (else by size alone).
+    d: the dimension; default the one the scene's blocks fix (a gravity vector,
+    pin points). A scene whose blocks fix none and whose multiplier system would
+    differ in 2 and 3 dimensions needs d (a ValueError says so).
     """
-    return VectorField(scene if d is None else scene.resolved(d))
+    if d is None:
+        d = scene.dimension()
+    if d is not None:
+        return VectorField(scene.resolved(d))
+    candidates = []
+    for dim in (2, 3):
+        try:
+            candidates.append(scene.resolved(dim))
+        except (ValueError, TypeError):
+            continue
+    if candidates and all(
+        eqx.tree_equal(c.multipliers, candidates[0].multipliers) is True
+        for c in candidates
+    ):
+        return VectorField(candidates[0])
+    raise ValueError(
+        "d: the scene's blocks do not fix its dimension, and its multiplier solve "
+        "depends on it; pass pj.vector_field(scene, d=2) or d=3"
+    )

@@ -39,6 +39,10 @@ class Force(eqx.Module):
         """Raise ValueError if the block does not fit a scene of n particles in d
         dimensions (d = None: before the dimension is known, indices only)."""
 
+    def dimension(self) -> int | None:
+        """The dimension d its arrays fix, or None when they fix none."""
+        return None
+
 
 class Gravity(Force):
     """Uniform gravitational acceleration: F_i = m_i g, U = -sum_i m_i g . q_i.
@@ -58,6 +62,9 @@ class Gravity(Force):
 
     def force(self, t, q, v, mass):
         return finite_mass(mass)[:, None] * self.g
+
+    def dimension(self):
+        return self.g.shape[-1]
 
     def potential(self, q, mass):
         return -jnp.sum(finite_mass(mass) * (q @ self.g))

@@ -271,14 +271,14 @@ def _rollout(
 ):
     if isinstance(solver, diffrax.SemiImplicitEuler):
         # Symplectic Euler splits the state: q moves with v, then v with a(q).
-        f = vector_field(scene)
+        f = vector_field(scene, state0.d)
         term = (
             diffrax.ODETerm(lambda t, v, args: v),
             diffrax.ODETerm(lambda t, q, args: f(t, State(q, jnp.zeros_like(q))).v),
         )
         y0 = (state0.q, state0.v)
     else:
-        term = diffrax.ODETerm(vector_field(scene))
+        term = diffrax.ODETerm(vector_field(scene, state0.d))
         y0 = state0
     if isinstance(controller, diffrax.StepTo):
         # Save every k-th step itself: exact values, no interpolation.

@@ -13,14 +13,7 @@ from jaxtyping import Array, Float
 from . import _checks
 from .constraints import Constraint, OnCircle, OnSurface, Pin, Rod
 from .forces import Force
-from .multipliers import (
-    CG,
-    Auto,
-    Baumgarte,
-    MultiplierSolver,
-    Tridiagonal,
-    tridiagonal_ok,
-)
+from .multipliers import Auto, Baumgarte, MultiplierSolver, Structure, analyse
 from .state import State
 
 
@@ -122,30 +115,39 @@ class Scene(eqx.Module):
         # IEEE gives 1/inf = 0, and the derivative there is 0 too (no double where).
         return 1.0 / self.mass
 
+    def structure(self, d: int) -> Structure | None:
+        """The multiplier system's structure in d dimensions (analysed once per
+        structure and cached), or None when the particle indices are traced."""
+        return analyse(self.constraints, self.mass, d)
+
     def check(self, d: int) -> None:
-        """Validate every block against n particles in d dimensions (ValueError)."""
+        """Validate every block, and the multiplier solver, against n particles in
+        d dimensions (ValueError)."""
         for block in self.forces + self.constraints:
             block.check(self.n, d)
-        if isinstance(self.multipliers, Tridiagonal) and (
-            tridiagonal_ok(self.constraints, self.mass, d) is False
-        ):
-            raise ValueError(
-                "multipliers: pj.Tridiagonal() needs rows that couple only to their "
-                "neighbours (a chain of rods listed in order); use pj.Auto(), "
-                "pj.Dense() or pj.CG()"
-            )
+        self.multipliers.validate(self.structure(d))
 
     def resolved(self, d: int) -> Scene:
-        """This scene with `Auto` replaced by the solver it picks for dimension d,
-        and a `CG` given the sparsity pattern of its multiplier system."""
-        solver = self.multipliers
-        if isinstance(solver, Auto):
-            solver = solver.choose(self.constraints, self.mass, self.n, d)
-        elif isinstance(solver, CG):
-            solver = solver.prepared(self.constraints, self.mass, self.n, d)
+        """This scene with its multiplier solver validated and prepared for its
+        structure in d dimensions: `Auto` replaced by the solver it picks, a `CG`
+        given the sparsity pattern of the system. Every entry point (simulate,
+        acceleration, vector_field, project, ensemble, fit) runs the scene it
+        returns; resolving a resolved scene changes nothing."""
+        structure = self.structure(d)
+        self.multipliers.validate(structure)
+        solver = self.multipliers.prepare(structure)
         if solver is self.multipliers:
             return self
         return eqx.tree_at(lambda s: s.multipliers, self, solver)
+
+    def dimension(self) -> int | None:
+        """d as the scene's blocks tell it (a gravity vector, pin points, circle
+        centres), or None when no block says."""
+        for block in self.forces + self.constraints:
+            d = block.dimension()
+            if d is not None:
+                return d
+        return None
 
     def check_state(self, state: State) -> None:
         """Shapes of `state` must fit the scene: q, v of shape (n, d), d = 2 or 3."""

@@ -17,8 +17,8 @@ SOLVERS = [pj.Dense(), pj.CG()]
 IDS = ["dense", "cg"]
 
 # One compiled program per scene structure, instead of op-by-op dispatch.
-accel = eqx.filter_jit(pj.acceleration)
-constraint_force = eqx.filter_jit(pj.constraint_force)
+accel = pj.acceleration  # jit-compiled inside
+constraint_force = pj.constraint_force
 
 
 def _with(scene: pj.Scene, solver) -> pj.Scene:

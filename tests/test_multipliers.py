@@ -262,7 +262,7 @@ def test_cg_preconditioned_by_chain_runs_takes_fewer_iterations():
     Q = pj.dynamics.applied_force(scene, 0.0, state)
     b = pj.multipliers.rhs(jac, w, Q, scene.feedback)
     plain = pj.CG()
-    chains = plain.prepared(scene.constraints, scene.mass, scene.n, 3)
+    chains = plain.prepare(scene.structure(3))
     solve = jax.jit(lambda solver, jac, b: solver.solve(jac, w, b))
     lam_plain, info_plain = solve(plain, jac, b)
     lam, info = solve(chains, jac, b)
@@ -301,7 +301,7 @@ def test_cached_structure_tells_scenes_apart():
     shuffled = pj.Rod(rod.i[::-1], rod.j[::-1], rod.length[::-1])
     heavy = scene.mass.at[5].set(jnp.inf)
     keys = {
-        pj.multipliers.structure_key(blocks, mass, 2)
+        pj.multipliers.analyse(blocks, mass, 2).key
         for blocks, mass in [
             (scene.constraints, scene.mass),
             ((swapped, scene.constraints[1]), scene.mass),

@@ -1,0 +1,118 @@
+"""J = dC/dq of the constraint blocks, as rows of local entries, and its products.
+
+Every product costs O(nnz): J u gathers, J^T lam scatter-adds, the diagonal and the
+superdiagonal of J W J^T come from the local entries alone.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float
+
+from ..constraints import Rows
+
+
+class Jacobian(eqx.Module):
+    """J = dC/dq of all constraint blocks, as rows of local entries.
+
+    rows: one `Rows` per block (blocks of no rows left out).
+    n: number of particles (static).
+    """
+
+    rows: tuple[Rows, ...]
+    n: int = eqx.field(static=True)
+
+    @property
+    def sizes(self) -> list[int]:
+        return [r.C.shape[0] for r in self.rows]
+
+    @property
+    def m(self) -> int:
+        return sum(self.sizes)
+
+    def _cat(self, name):
+        return jnp.concatenate([getattr(r, name) for r in self.rows])
+
+    @property
+    def C(self) -> Float[Array, " m"]:
+        """C(q), shape (m,)."""
+        return self._cat("C")
+
+    @property
+    def Cdot(self) -> Float[Array, " m"]:
+        """J v, shape (m,)."""
+        return self._cat("Cdot")
+
+    @property
+    def jdotv(self) -> Float[Array, " m"]:
+        """Jdot v, shape (m,)."""
+        return self._cat("jdotv")
+
+    def mv(self, u: Float[Array, "n d"]) -> Float[Array, " m"]:
+        """J u for u of shape (n, d)."""
+        return jnp.concatenate(
+            [jnp.sum(r.G * u[r.index], axis=(1, 2)) for r in self.rows]
+        )
+
+    def rmv(self, lam: Float[Array, " m"]) -> Float[Array, "n d"]:
+        """J^T lam, shape (n, d): a scatter-add of each row's entries."""
+        d = self.rows[0].G.shape[-1]
+        out = jnp.zeros((self.n, d), lam.dtype)
+        for r, part in zip(
+            self.rows, jnp.split(lam, np.cumsum(self.sizes)[:-1]), strict=True
+        ):
+            out = out.at[r.index].add(r.G * part[:, None, None])
+        return out
+
+    def dense(self) -> Float[Array, "m n d"]:
+        """The full Jacobian, shape (m, n, d), for small systems."""
+        blocks = []
+        for r in self.rows:
+            m = r.C.shape[0]
+            full = jnp.zeros((m, self.n, r.G.shape[-1]), r.G.dtype)
+            blocks.append(full.at[jnp.arange(m)[:, None], r.index].add(r.G))
+        return jnp.concatenate(blocks)
+
+    def diagonal(self, w: Float[Array, " n"]) -> Float[Array, " m"]:
+        """diag(J W J^T), shape (m,), from the local entries alone.
+
+        Exact when an element touches each particle once, the rule every
+        `LocalConstraint` keeps (checked by `pj.multipliers.analyse`); the general
+        path's index lists every particle once too.
+        """
+        return jnp.concatenate(
+            [jnp.sum(w[r.index][..., None] * r.G**2, axis=(1, 2)) for r in self.rows]
+        )
+
+    def superdiagonal(self, w: Float[Array, " n"]) -> Float[Array, " m-1"]:
+        """A[a, a + 1] of A = J W J^T, shape (m - 1,), in O(m k^2)."""
+        parts = []
+        previous = None
+        for r in self.rows:
+            if previous is not None:  # the pair across two blocks
+                parts.append(
+                    _coupling(
+                        w, previous.index[-1:], previous.G[-1:], r.index[:1], r.G[:1]
+                    )
+                )
+            parts.append(_coupling(w, r.index[:-1], r.G[:-1], r.index[1:], r.G[1:]))
+            previous = r
+        return jnp.concatenate(parts)
+
+
+def _coupling(w, index_a, G_a, index_b, G_b):
+    """A[a, b] = sum over shared particles p of w_p G_a[p] . G_b[p], row by row.
+
+    index_*: shape (r, k_*); G_*: shape (r, k_*, d). Returns shape (r,).
+    """
+    same = index_a[:, :, None] == index_b[:, None, :]  # (r, k_a, k_b)
+    dots = jnp.einsum("rad,rbd->rab", G_a, G_b)
+    return jnp.sum(jnp.where(same, w[index_a][:, :, None] * dots, 0.0), axis=(1, 2))
+
+
+def linearize(constraints, q, v) -> Jacobian:
+    """Linearise every constraint block at (q, v); blocks of no rows are left out."""
+    rows = (c.linearize(q, v) for c in constraints)
+    return Jacobian(tuple(r for r in rows if r.C.shape[0] > 0), q.shape[0])
