@@ -5,7 +5,6 @@ not only that nothing is NaN. float64 (conftest).
 
 from __future__ import annotations
 
-import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 import pytest
