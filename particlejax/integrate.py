@@ -105,7 +105,8 @@ def _number(name: str, x, *, positive=True) -> float:
     except (TypeError, ValueError):
         raise TypeError(f"{name}: expected a number, got {x!r}") from None
     if not math.isfinite(value) or (positive and value <= 0):
-        raise ValueError(f"{name}: must be a finite number > 0, got {x!r}")
+        what = "a finite number > 0" if positive else "a finite number"
+        raise ValueError(f"{name}: must be {what}, got {x!r}")
     return value
 
 
@@ -140,17 +141,18 @@ def time_grid(t0: float, t1: float, dt: float) -> np.ndarray:
 
 
 def _step_to_times(controller: diffrax.StepTo, t0: float, t1: float) -> np.ndarray:
-    """The times of a user's `diffrax.StepTo(ts)`: they must run from t0 to t1."""
+    """The times of a user's `diffrax.StepTo(ts)`: they must run from t0 to t1 (as
+    the times' own dtype holds them)."""
     ts = _checks.values(controller.ts)
     if ts is None:
         raise TypeError("stepsize_controller: StepTo(ts) needs concrete times")
-    ts = np.asarray(ts, dtype=np.float64)
-    if ts[0] != t0 or ts[-1] != t1 or np.any(np.diff(ts) <= 0):
+    ends = np.asarray([t0, t1]).astype(ts.dtype)
+    if ts[0] != ends[0] or ts[-1] != ends[1] or np.any(np.diff(ts) <= 0):
         raise ValueError(
             f"stepsize_controller: StepTo(ts) must increase from t0 = {t0:g} to t1 "
             f"= {t1:g}, got ts from {ts[0]:g} to {ts[-1]:g}"
         )
-    return ts
+    return np.asarray(ts, dtype=np.float64)
 
 
 # A start state's violation, relative to its scale, accepted by default: what a
@@ -410,7 +412,7 @@ def _plan(
     scene.check_state(state0)
     scene = scene.resolved(state0.d)
     t0 = _number("t0", t0, positive=False)
-    t1 = _number("t1", t1)
+    t1 = _number("t1", t1, positive=False)
     dt = _number("dt", dt)
     if t1 <= t0:
         raise ValueError(f"t1: must be > t0 = {t0}, got {t1}")

@@ -102,8 +102,8 @@ class Counting(eqx.Module):
         return self.f(t, y, args)
 
 
-def _terms(scene, solver, counter=None):
-    f = pj.vector_field(scene)
+def _terms(scene, solver, d, counter=None):
+    f = pj.vector_field(scene, d)
     wrap = (lambda g: Counting(g, counter)) if counter is not None else (lambda g: g)
     if isinstance(solver, diffrax.SemiImplicitEuler):
         # As pj.simulate splits it: q moves with v, then v with a(q).
@@ -114,7 +114,7 @@ def _terms(scene, solver, counter=None):
 
 @eqx.filter_jit
 def _solve(scene, state0, t1, dt, tol, ts, solver, adaptive, max_steps, counter):
-    terms = _terms(scene, solver, counter)
+    terms = _terms(scene, solver, state0.d, counter)
     if isinstance(solver, diffrax.SemiImplicitEuler):
         y0 = (state0.q, state0.v)
     else:
@@ -160,6 +160,9 @@ def rollout(
     structure and method reuse the compilation whatever dt and tol are."""
     dtype = state0.q.dtype
     tol = jnp.asarray(1e-6 if tol is None else tol, dtype)
+    # Resolved on the concrete scene, as pj.simulate resolves it: inside _solve's
+    # trace the indices are traced and Auto could not see the structure.
+    scene = scene.resolved(state0.d)
     return _solve(
         scene,
         state0,

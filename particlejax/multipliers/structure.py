@@ -113,7 +113,8 @@ class Structure:
         particle, or a row of A would have more than PATTERN_MAX_WIDTH entries)."""
         if not self.local or self.m == 0:
             return None
-        return _build_pattern(self)
+        with jax.ensure_compile_time_eval():  # concrete arrays, even in a trace
+            return _build_pattern(self)
 
 
 _cache: dict = {}
