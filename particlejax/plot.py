@@ -9,13 +9,14 @@ and animate a trajectory to GIF, MP4 or HTML.
     animate(scene, traj, path)      a movie at a target frame rate (frames are
                                     picked from the trajectory, not one per step)
 
-matplotlib (and Pillow, for GIFs) are the optional `plot` extra: they are imported
-inside the functions, so `import particlejax` never needs them. A 3D scene is drawn
-in an orthographic projection from `view = (azimuth, elevation)` in degrees.
+matplotlib (and Pillow, for GIFs) are dependencies of particlejax, imported inside
+the functions, so `import particlejax` does not load them. A 3D scene is drawn in an
+orthographic projection from `view = (azimuth, elevation)` in degrees.
 """
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -47,9 +48,10 @@ _PARTICLE = "#2b6cb0"
 def _pyplot():
     try:
         import matplotlib.pyplot as plt
-    except ImportError:  # pragma: no cover - the extra is missing
+    except ImportError as e:  # pragma: no cover - a broken install
         raise ImportError(
-            "particlejax.plot needs matplotlib: pip install 'particlejax[plot]'"
+            f"particlejax.plot needs matplotlib, a dependency of particlejax, and it "
+            f"does not import ({e}): pip install --force-reinstall particlejax"
         ) from None
     return plt
 
@@ -303,12 +305,44 @@ def violation(scene: Scene, traj: Trajectory, ax: Axes | None = None) -> Axes:
 
 
 def diagnostics(scene: Scene, traj: Trajectory) -> Figure:
-    """One figure with `energy` and `violation` side by side."""
+    """One figure with `energy` and `violation` side by side; `energy` alone for a
+    scene without constraints (there is no violation to show)."""
+    if not scene.constraints:
+        fig, ax = _pyplot().subplots(figsize=(5.0, 3.2))
+        energy(scene, traj, ax)
+        fig.tight_layout()
+        return fig
     fig, (left, right) = _pyplot().subplots(1, 2, figsize=(9.0, 3.2))
     energy(scene, traj, left)
     violation(scene, traj, right)
     fig.tight_layout()
     return fig
+
+
+# matplotlib's player takes its button icons from Font Awesome on a CDN; these
+# characters (with U+FE0E: text, not emoji) need nothing from the network.
+_ICONS = {
+    "fa fa-minus": "&#8722;",
+    "fa fa-fast-backward": "&#9664;&#xFE0E;&#9664;&#xFE0E;",
+    "fa fa-step-backward": "|&#9664;&#xFE0E;",
+    "fa fa-play fa-flip-horizontal": "&#9664;&#xFE0E;",
+    "fa fa-pause": "&#10074;&#10074;",
+    "fa fa-play": "&#9654;&#xFE0E;",
+    "fa fa-step-forward": "&#9654;&#xFE0E;|",
+    "fa fa-fast-forward": "&#9654;&#xFE0E;&#9654;&#xFE0E;",
+    "fa fa-plus": "+",
+}
+
+
+def _self_contained(html: str) -> str:
+    """matplotlib's JavaScript player without its stylesheet link to the network:
+    the buttons get plain characters, so the file plays offline."""
+    html = re.sub(r"<link[^>]*font-awesome[^>]*>", "", html)
+    return re.sub(
+        r'<i class="(fa [^"]*)"></i>',
+        lambda m: _ICONS.get(m.group(1), m.group(1).split("-")[-1]),
+        html,
+    )
 
 
 def frame_indices(
@@ -355,7 +389,8 @@ def animate(
     showing `speed` seconds of simulated time (see `frame_indices`).
 
     path: where to write; the suffix picks the format: ".gif" (Pillow), ".mp4"
-    (needs ffmpeg on the PATH) or ".html" (a self-contained JavaScript player).
+    (needs ffmpeg on the PATH) or ".html" (a self-contained JavaScript player: the
+    frames and the player in one file, nothing loaded from the network).
     path=None returns the HTML player for a notebook (an IPython HTML object when
     IPython is there, else the HTML string).
     trail: draw each particle's path over the last `trail` frames.
@@ -405,7 +440,7 @@ def animate(
     )
     try:
         if suffix is None or suffix == ".html":
-            html = movie.to_jshtml(fps=rate, default_mode="loop")
+            html = _self_contained(movie.to_jshtml(fps=rate, default_mode="loop"))
             if suffix == ".html":
                 Path(path).write_text(html)
                 return Path(path)

@@ -204,3 +204,29 @@ def test_animate_a_3d_trajectory_with_trails(tmp_path):
     traj = pj.Trajectory(np.linspace(0, 0.5, 6), q, np.zeros_like(q))
     path = plot.animate(scene, traj, tmp_path / "c.gif", fps=10, trail=3, dpi=30)
     assert Image.open(path).n_frames == 6
+
+
+def test_diagnostics_draw_only_what_the_scene_has():
+    scene, _ = scenes.spring()
+    t = np.linspace(0.0, 1.0, 11)
+    q = np.zeros((11, 2, 2))
+    q[:, 1, 0] = 1.1 + 0.1 * np.cos(10 * t)
+    fig = plot.diagnostics(scene, pj.Trajectory(t, q, np.zeros_like(q)))
+    (ax,) = fig.axes  # no constraints: no empty violation panel
+    assert ax.get_title() == "energy drift"
+    scene, traj = swinging(T=11)
+    titles = [a.get_title() for a in plot.diagnostics(scene, traj).axes]
+    assert titles == ["energy drift", "constraint violation"]
+
+
+def test_the_html_movie_loads_nothing_from_the_network(tmp_path):
+    import re
+
+    scene, traj = swinging(T=21, t1=1.0)
+    path = plot.animate(scene, traj, tmp_path / "swing.html", fps=5, dpi=30)
+    notebook = plot.animate(scene, traj, fps=5, dpi=30)
+    for text in (path.read_text(), getattr(notebook, "data", notebook)):
+        assert not re.search(r"(https?:)?//[\w.-]+\.\w+/", text.replace("\\/", "/"))
+        assert "<link" not in text and 'class="fa' not in text
+        assert 'title="Play"' in text and "&#9654;" in text  # the buttons remain
+        assert text.count("data:image/png;base64") >= 2  # the frames, inline
