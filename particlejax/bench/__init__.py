@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import importlib.util
 import json
 import math
 import os
@@ -32,9 +33,9 @@ QUICK_PROBLEMS = ("pendulum", "chain8")
 QUICK_METHODS = ("Euler", "RK4", "Tsit5", "Tsit5+PID", "Dopri8+PID")
 
 
-def _parser():
+def _parser(prog: str):
     p = argparse.ArgumentParser(
-        prog="python -m particlejax.bench",
+        prog=prog,
         description="particlejax benchmarks: work-precision, stability, drift, speed",
     )
     p.add_argument("--quick", action="store_true", help="a small subset (< 3 min)")
@@ -98,13 +99,25 @@ def _scale(argv):
     return scale.main(argv)
 
 
-def main(argv: list[str] | None = None) -> int:
-    """Run the benchmarks; returns the exit status."""
+def main(argv: list[str] | None = None, prog: str | None = None) -> int:
+    """Run the benchmarks; returns the exit status. prog: the name its help and
+    errors give it (`particlejax bench` when the CLI hands over)."""
     argv = list(sys.argv[1:] if argv is None else argv)
     if "--scale" in argv:
         argv.remove("--scale")
         return _scale(argv)
-    args = _parser().parse_args(argv)
+    prog = prog or "python -m particlejax.bench"
+    args = _parser(prog).parse_args(argv)
+    sections = args.only or SECTIONS
+    if "wp" in sections and importlib.util.find_spec("scipy") is None:
+        # Before anything runs: its references (solve_ivp, ellipk) are scipy's.
+        print(
+            f"{prog}: the work-precision section needs scipy "
+            "(its reference solutions), which this install lacks: pip install "
+            "'particlejax[bench]', or run the others: --only stability drift perf",
+            file=sys.stderr,
+        )
+        return 2
 
     import jax
 
@@ -115,7 +128,6 @@ def main(argv: list[str] | None = None) -> int:
 
     quick = args.quick
     repeats = args.repeats or (2 if quick else 5)
-    sections = args.only or SECTIONS
     os.makedirs(args.out, exist_ok=True)
     start = time.perf_counter()
     results = {"quick": quick, "repeats": repeats, "backend": jax.default_backend()}
