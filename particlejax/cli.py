@@ -5,32 +5,46 @@ the benchmark harness (`particlejax bench`) and the fitter (`particlejax fit`).
     particlejax bench ...        particlejax.bench.main(argv)
     particlejax fit ...          particlejax.fit.main(argv)
 
-Bad arguments get a one-line message and exit code 2, never a traceback; a rollout
-that blows up gets its message and exit code 1. JAX is imported only once the
-arguments are good, so `--help` and mistakes answer at once.
+Bad arguments, and a missing piece of the install (ffmpeg for an .mp4, say), get a
+one-line message and exit code 2 before anything is simulated, never a traceback; a
+rollout that blows up gets its message and exit code 1. JAX is imported only once
+the arguments are good, so `--help` and mistakes answer at once: the scene
+catalog's parameters are read from particlejax/scenes.py's source, not imported.
+
+Compiled programs are kept in JAX's persistent compilation cache, so a second run
+of the same scene skips most of the compiling: by default in
+$XDG_CACHE_HOME/particlejax/jax (~/.cache/particlejax/jax), elsewhere with
+--cache-dir or PARTICLEJAX_CACHE_DIR, off with --no-cache or PARTICLEJAX_CACHE_DIR=off.
 """
 
 from __future__ import annotations
 
 import argparse
 import ast
+import difflib
+import functools
 import importlib
 import inspect
 import math
+import os
+import re
 import sys
+import textwrap
 import time
 from collections.abc import Sequence
 from pathlib import Path
 
 DEFAULT_SCENE = "cloth"
 
-# name: (what it is, default t1, default dt, movie trail in frames)
+# name: (what it is, default t1, default dt, movie trail in frames). Each default
+# t1 is a whole number of default dt steps.
 SCENES = {
     "pendulum": ("a point pendulum on a rod", 4.0, 1e-3, 0),
     "double_pendulum": ("two rods from a pivot, chaotic", 8.0, 1e-3, 0),
     "chain": ("n masses hanging by n rods", 4.0, 1e-3, 0),
     "spring": ("a mass on a spring: a harmonic oscillator", 3.0, 1e-3, 0),
-    "orbit": ("a two-body Kepler orbit", 4 * math.pi, 2e-3, 40),
+    # 4 pi, about two orbits, as 6283 whole steps of 2e-3.
+    "orbit": ("a two-body Kepler orbit", 12.566, 2e-3, 40),
     "cloth": ("a rod cloth pinned at two corners (3D)", 3.0, 2e-3, 0),
     "bead_on_wire": ("a bead on a wire (pj.OnSurface)", 4.0, 1e-3, 0),
     "tinkertoy": ("a rigid triangle of rods hung by a rod", 6.0, 1e-3, 0),
@@ -51,17 +65,46 @@ SOLVERS = {
     "dopri8": ("diffrax.Dopri8", True),
     "kvaerno5": ("diffrax.Kvaerno5", True),
 }
+RTOL, ATOL = 1e-6, 1e-8  # the adaptive solvers' defaults
 
-# Scenes with many constraint rows solve the multiplier system by CG by default.
-CG_SCENES = ("cloth",)
+# Scene parameters the command line sets by an option of its own, not -p.
+OWN_OPTIONS = {"multipliers": "--multipliers", "solver": "--multipliers"}
+
+CACHE_ENV = "PARTICLEJAX_CACHE_DIR"
+_OFF = ("", "0", "off", "no", "none", "false")
+
+
+def multiplier_solvers() -> dict[str, str]:
+    """The --multipliers choices: name -> the pj.MultiplierSolver class that makes
+    it. The one place the command line names the family's members."""
+    return {"auto": "Auto", "dense": "Dense", "cg": "CG", "tridiagonal": "Tridiagonal"}
 
 
 class UsageError(Exception):
-    """Bad arguments: reported in one line, exit code 2."""
+    """Bad arguments or a missing tool: reported in one line, exit code 2."""
+
+
+def _close(word: str, choices) -> str:
+    """'; did you mean X?' for the choice nearest `word`, or ''."""
+    match = difflib.get_close_matches(word, list(choices), n=1, cutoff=0.6)
+    return f"; did you mean {match[0]}?" if match else ""
 
 
 class _Parser(argparse.ArgumentParser):
+    """Errors as UsageError, with the nearest option or choice suggested."""
+
+    options: tuple[str, ...] = ()  # every option string of every command
+
     def error(self, message):
+        unknown = re.match(r"unrecognized arguments: (.*)", message)
+        if unknown:
+            for word in unknown.group(1).split():
+                if word.startswith("-"):
+                    message += _close(word.partition("=")[0], self.options)
+                    break
+        choice = re.search(r"invalid choice: '([^']*)' \(choose from (.*)\)", message)
+        if choice:
+            message += _close(choice.group(1), re.findall(r"'([^']*)'", choice[2]))
         raise UsageError(f"{self.prog}: error: {message}")
 
 
@@ -75,7 +118,8 @@ def _positive(text: str) -> float:
     return value
 
 
-def _param(text: str) -> tuple[str, object]:
+def _param(text: str) -> tuple[str, object, str]:
+    """KEY=VALUE -> (key, value, the text of the value)."""
     key, sep, raw = text.partition("=")
     if not sep or not key.isidentifier():
         raise argparse.ArgumentTypeError(f"expected KEY=VALUE, got {text!r}")
@@ -83,7 +127,7 @@ def _param(text: str) -> tuple[str, object]:
         value = ast.literal_eval(raw)
     except (ValueError, SyntaxError):
         value = raw  # a bare word such as links=springs
-    return key, value
+    return key, value, raw
 
 
 def _scene_name(text: str) -> str:
@@ -91,8 +135,115 @@ def _scene_name(text: str) -> str:
     if name not in SCENES:
         raise argparse.ArgumentTypeError(
             f"unknown scene {text!r}; choose from {', '.join(SCENES)}"
+            + _close(name, SCENES)
         )
     return name
+
+
+# ----------------------------------------------------------------------------------
+# The catalog's parameters, read from scenes.py's source (no JAX import).
+
+
+@functools.cache
+def scene_parameters(name: str) -> dict[str, tuple[str, str, int]]:
+    """The parameters of `pj.scenes.<name>` that -p sets: {parameter: (kind, default
+    as written, length of a tuple default)}, kind one of "int", "float", "str",
+    "bool", "tuple" or "any", from the annotation or else the default."""
+    source = Path(__file__).with_name("scenes.py").read_text()
+    (node,) = [
+        n
+        for n in ast.parse(source).body
+        if isinstance(n, ast.FunctionDef) and n.name == name
+    ]
+    a = node.args
+    positional = a.posonlyargs + a.args
+    defaults = [None] * (len(positional) - len(a.defaults)) + a.defaults
+    table = {}
+    pairs = [
+        *zip(positional, defaults, strict=True),
+        *zip(a.kwonlyargs, a.kw_defaults, strict=True),
+    ]
+    for arg, default in pairs:
+        if arg.arg in OWN_OPTIONS:
+            continue
+        annotation = arg.annotation or ast.Pass()
+        names = {n.id for n in ast.walk(annotation) if isinstance(n, ast.Name)}
+        kind = next((k for k in ("bool", "int", "float", "str") if k in names), None)
+        if kind is None:
+            if isinstance(default, ast.Tuple):
+                kind = "tuple"
+            elif isinstance(default, ast.Constant):
+                value = default.value
+                kind = "any" if value is None else type(value).__name__
+            else:
+                kind = "float"  # an expression such as np.pi / 2
+        text = "" if default is None else ast.unparse(default)
+        text = text.replace("np.", "").replace(" ", "")
+        length = len(default.elts) if isinstance(default, ast.Tuple) else 0
+        table[arg.arg] = (kind, text, length)
+    return table
+
+
+_WANTS = {
+    "int": "an int",
+    "float": "a number",
+    "str": "a string",
+    "bool": "True or False",
+    "any": "a value",
+}
+
+
+def _is_number(x) -> bool:
+    return isinstance(x, (int, float)) and not isinstance(x, bool)
+
+
+def _scene_params(name: str, params) -> dict:
+    """-p values checked against the scene's parameters and converted to their
+    kinds; UsageError naming the parameter and what it takes."""
+    table = scene_parameters(name)
+    out = {}
+    for key, value, raw in params:
+        where = f"particlejax run: error: {name}: -p {key}={raw}"
+        if key in OWN_OPTIONS:
+            raise UsageError(f"{where}: set it with {OWN_OPTIONS[key]}, not -p")
+        if key not in table:
+            raise UsageError(
+                f"particlejax run: error: {name} has no parameter {key!r}; its "
+                f"parameters: {', '.join(table)}" + _close(key, table)
+            )
+        kind, default, length = table[key]
+        if kind == "float" and isinstance(value, str):
+            try:
+                value = float(value)  # inf, nan
+            except ValueError:
+                pass
+        ok = {
+            "int": isinstance(value, int) and not isinstance(value, bool),
+            "float": _is_number(value),
+            "str": isinstance(value, str),
+            "bool": isinstance(value, bool),
+            "tuple": isinstance(value, (tuple, list))
+            and len(value) == length
+            and all(_is_number(x) for x in value),
+            "any": True,
+        }[kind]
+        if not ok:
+            wants = (
+                f"{length} numbers, written {default}"
+                if kind == "tuple"
+                else f"{_WANTS[kind]} (default {default})"
+            )
+            raise UsageError(f"{where}: {key} takes {wants}, got {raw!r}")
+        if kind == "float":
+            value = float(value)
+        elif kind == "tuple":
+            value = tuple(float(x) for x in value)
+        out[key] = value
+    return out
+
+
+# ----------------------------------------------------------------------------------
+# The parser.
 
 
 def _epilog() -> str:
@@ -104,6 +255,34 @@ def _epilog() -> str:
         f"solvers: fixed step: {fixed}\n"
         f"         adaptive (a PID controller, --rtol/--atol): {adaptive}\n"
     )
+
+
+def _run_epilog() -> str:
+    lines = [
+        f"scenes (default {DEFAULT_SCENE}), their default --t1 and --dt, and the",
+        "parameters -p KEY=VALUE sets, with their defaults:",
+    ]
+    for name, (what, t1, dt, _) in SCENES.items():
+        lines.append(f"  {name:16s} {what}; --t1 {t1:g} --dt {dt:g}")
+        params = " ".join(f"{k}={v[1]}" for k, v in scene_parameters(name).items())
+        lines += textwrap.wrap(
+            params, 86, initial_indent=" " * 19, subsequent_indent=" " * 19
+        )
+    fixed = ", ".join(k for k, (_, adaptive) in SOLVERS.items() if not adaptive)
+    adaptive = ", ".join(k for k, (_, a) in SOLVERS.items() if a)
+    lines += [
+        "",
+        f"solvers: fixed step: {fixed}",
+        f"         adaptive (a PID controller, --rtol/--atol): {adaptive}",
+        "",
+        "A fixed-step solver takes whole steps of --dt: a --t1 that is not a whole",
+        "number of them is rounded to the nearest that is, and the run says so.",
+        "",
+        f"compilation cache: compiled programs are kept in {_default_cache_dir()}",
+        f"(--cache-dir DIR or {CACHE_ENV}=DIR: elsewhere; --no-cache or",
+        f"{CACHE_ENV}=off: none)",
+    ]
+    return "\n".join(lines) + "\n"
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -119,8 +298,9 @@ def build_parser() -> argparse.ArgumentParser:
         "run",
         help="simulate a catalog scene, write a movie and print a summary",
         description="Simulate a catalog scene, write a movie of it and print a "
-        "one-line summary (steps, simulated and wall time, max |C|, energy drift).",
-        epilog=_epilog(),
+        "one-line summary (steps, max |C|, energy drift, and where the wall time "
+        "went: import, compile, simulate, movie).",
+        epilog=_run_epilog(),
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     run.add_argument(
@@ -131,8 +311,14 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="SCENE",
         help=f"one of: {', '.join(SCENES)} (default {DEFAULT_SCENE})",
     )
-    run.add_argument("--t1", type=_positive, help="simulated time (s)")
-    run.add_argument("--dt", type=_positive, help="time step (initial, if adaptive)")
+    run.add_argument(
+        "--t1", type=_positive, help="simulated time (s); default: the scene's, below"
+    )
+    run.add_argument(
+        "--dt",
+        type=_positive,
+        help="time step (initial, if adaptive); default: the scene's, below",
+    )
     run.add_argument(
         "--solver",
         default="rk4",
@@ -142,12 +328,17 @@ def build_parser() -> argparse.ArgumentParser:
     )
     run.add_argument(
         "--multipliers",
-        choices=("auto", "dense", "cg", "tridiagonal"),
-        help="how the multiplier system is solved (default: cg for the cloth, "
-        "the scene's own, pj.Auto(), otherwise)",
+        choices=list(multiplier_solvers()),
+        help="how the multiplier system is solved: "
+        f"{', '.join(multiplier_solvers())} (default: the scene's own, pj.Auto(), "
+        "which picks from the scene's structure)",
     )
-    run.add_argument("--rtol", type=_positive, default=1e-6, help="adaptive rtol")
-    run.add_argument("--atol", type=_positive, default=1e-8, help="adaptive atol")
+    run.add_argument(
+        "--rtol", type=_positive, help=f"adaptive solvers only (default {RTOL:g})"
+    )
+    run.add_argument(
+        "--atol", type=_positive, help=f"adaptive solvers only (default {ATOL:g})"
+    )
     run.add_argument(
         "-p",
         "--param",
@@ -155,20 +346,19 @@ def build_parser() -> argparse.ArgumentParser:
         type=_param,
         default=[],
         metavar="KEY=VALUE",
-        help="a scene parameter, e.g. -p rows=12 -p links=springs (repeatable)",
+        help="a scene parameter, e.g. -p rows=12 -p links=springs (repeatable; "
+        "each scene's are listed below)",
     )
     run.add_argument(
         "--out",
-        default="particlejax.gif",
         help="the movie: .gif, .mp4 (needs ffmpeg) or .html (default particlejax.gif)",
     )
     run.add_argument("--no-movie", action="store_true", help="write no movie")
-    run.add_argument("--fps", type=_positive, default=25.0, help="movie frame rate")
+    run.add_argument("--fps", type=_positive, help="movie frame rate (default 25)")
     run.add_argument(
         "--speed",
         type=_positive,
-        default=1.0,
-        help="simulated seconds per second of movie",
+        help="simulated seconds per second of movie (default 1)",
     )
     run.add_argument(
         "--progress",
@@ -182,11 +372,21 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="simulate in float32 (default float64)",
     )
+    run.add_argument(
+        "--cache-dir",
+        metavar="DIR",
+        help=f"JAX's persistent compilation cache (default {_default_cache_dir()})",
+    )
+    run.add_argument(
+        "--no-cache", action="store_true", help="no persistent compilation cache"
+    )
     for name, what in (
         ("bench", "benchmarks: speed, accuracy, scaling (particlejax.bench)"),
         ("fit", "fit scene parameters to motion (particlejax.fit)"),
     ):
         commands.add_parser(name, help=what, add_help=False)
+    parser.options = tuple(run._option_string_actions)
+    parser.run = run
     return parser
 
 
@@ -202,66 +402,227 @@ def _delegate(command: str, argv: list[str]) -> int:
             file=sys.stderr,
         )
         return 2
+    # Its help and errors call it what the user typed.
+    named = "prog" in inspect.signature(main).parameters
     try:
-        code = main(argv)
+        code = main(argv, prog=f"particlejax {command}") if named else main(argv)
     except SystemExit as e:  # its own argparse: --help, or bad arguments (2)
         code = e.code
     return 0 if code is None else code if isinstance(code, int) else 2
 
 
+# ----------------------------------------------------------------------------------
+# Checks made before anything is imported or simulated.
+
+
+def _refuse(message: str):
+    raise UsageError(f"particlejax run: error: {message}")
+
+
+def _check_options(args) -> None:
+    """Options that would mean nothing together are refused, as the API does."""
+    adaptive = SOLVERS[args.solver][1]
+    for name in ("rtol", "atol"):
+        if getattr(args, name) is not None and not adaptive:
+            choices = ", ".join(k for k, (_, a) in SOLVERS.items() if a)
+            _refuse(
+                f"--{name}: {args.solver} takes fixed steps of --dt and has no "
+                f"error control, so --{name} would mean nothing; pick an adaptive "
+                f"solver (--solver {choices}) or drop --{name}"
+            )
+    if args.no_movie:
+        for name in ("out", "fps", "speed"):
+            if getattr(args, name) is not None:
+                _refuse(f"--{name} sets the movie, and --no-movie writes none")
+    if args.no_cache and args.cache_dir is not None:
+        _refuse("--cache-dir and --no-cache contradict each other; pass one")
+
+
 def _check_out(args) -> Path | None:
     if args.no_movie:
         return None
-    out = Path(args.out)
+    out = Path(args.out or "particlejax.gif")
     if out.suffix.lower() not in (".gif", ".mp4", ".html"):
-        raise UsageError(
-            f"particlejax run: error: --out: the suffix picks the format, one of "
-            f".gif, .mp4, .html; got {args.out!r}"
+        _refuse(
+            f"--out: the suffix picks the format, one of .gif, .mp4, .html; "
+            f"got {str(out)!r}"
         )
     if not out.parent.exists():
-        raise UsageError(
-            f"particlejax run: error: --out: the folder {str(out.parent)!r} does "
-            "not exist"
-        )
+        _refuse(f"--out: the folder {str(out.parent)!r} does not exist")
     if out.suffix.lower() == ".mp4":
         import shutil
 
         if shutil.which("ffmpeg") is None:
-            raise UsageError(
-                "particlejax run: error: --out: writing .mp4 needs ffmpeg on the "
-                "PATH, and it is not there; use a .gif or .html"
+            _refuse(
+                "--out: writing .mp4 needs ffmpeg on the PATH, and it is not there; "
+                "use a .gif or .html"
             )
     return out
+
+
+def _check_movie_tools(out: Path | None) -> None:
+    """matplotlib (and Pillow for a GIF) import now, or the run stops before
+    simulating: both are dependencies of particlejax, so a failure here is a
+    broken install."""
+    if out is None:
+        return
+    needs = [("matplotlib", "matplotlib.pyplot")]
+    if out.suffix.lower() == ".gif":
+        needs.append(("Pillow", "PIL.Image"))
+    for package, module in needs:
+        try:
+            if module == "matplotlib.pyplot":
+                import matplotlib
+
+                matplotlib.use("Agg")  # files only: no display needed
+            importlib.import_module(module)
+        except ImportError as e:
+            _refuse(
+                f"--out: writing {out.name} needs {package}, which does not import "
+                f"({e}); it is a dependency of particlejax, so reinstall it "
+                "(pip install --force-reinstall particlejax), or pass --no-movie"
+            )
+
+
+def _whole_steps(args, t1: float, dt: float) -> float:
+    """t1, rounded to a whole number of fixed steps of dt (said on stderr)."""
+    if SOLVERS[args.solver][1]:
+        return t1  # adaptive: dt is only the first step
+    steps = max(1, round(t1 / dt))
+    if abs(steps * dt - t1) <= 1e-9 * t1:
+        return t1
+    rounded = float(f"{steps * dt:.12g}")
+    what = "--t1" if args.t1 is not None else f"{args.scene}'s default --t1"
+    print(
+        f"particlejax run: {what} {t1:g} is not a whole number of --dt {dt:g} "
+        f"steps: taking {steps} steps, to t1 = {rounded:g}",
+        file=sys.stderr,
+    )
+    return rounded
+
+
+def _default_cache_dir() -> str:
+    home = os.environ.get("XDG_CACHE_HOME") or os.path.join("~", ".cache")
+    return os.path.join(home, "particlejax", "jax")
+
+
+def cache_dir(args) -> str | None:
+    """Where the persistent compilation cache lives: --cache-dir, then
+    $PARTICLEJAX_CACHE_DIR (off, 0 or empty: none), then JAX's own
+    $JAX_COMPILATION_CACHE_DIR, then the default under the user's cache home.
+    None: no cache."""
+    if args.no_cache:
+        return None
+    path = args.cache_dir
+    if path is None:
+        path = os.environ.get(CACHE_ENV)
+        if path is not None and path.strip().lower() in _OFF:
+            return None
+    if path is None:
+        path = os.environ.get("JAX_COMPILATION_CACHE_DIR") or _default_cache_dir()
+    return os.path.expanduser(path)
+
+
+# ----------------------------------------------------------------------------------
+# Where the time goes.
+
+
+class _Clock:
+    """Wall time of the phases of a run. Compiling (tracing, lowering, XLA, or
+    reading the persistent cache) is timed by JAX's own monitoring events: their
+    intervals, merged, are the compile time, taken out of the phase they fell in."""
+
+    EVENTS = (
+        "/jax/core/compile/jaxpr_trace_duration",
+        "/jax/core/compile/jaxpr_to_mlir_module_duration",
+        "/jax/core/compile/backend_compile_duration",
+    )
+    current: _Clock | None = None  # the clock JAX's events go to
+    _registered = False
+
+    def __init__(self):
+        self.start = time.perf_counter()
+        self.spans: list[tuple[float, float]] = []
+        self.hits = 0
+        self.phases: dict[str, tuple[float, float]] = {}
+
+    def listen(self):
+        """Take JAX's compile events from now on (one listener per process)."""
+        import jax.monitoring
+
+        if not _Clock._registered:
+            jax.monitoring.register_event_duration_secs_listener(_Clock._on_duration)
+            jax.monitoring.register_event_listener(_Clock._on_event)
+            _Clock._registered = True
+        _Clock.current = self
+
+    @staticmethod
+    def _on_duration(event, duration, **_):
+        if event in _Clock.EVENTS and _Clock.current is not None:
+            end = time.perf_counter()
+            _Clock.current.spans.append((end - duration, end))
+
+    @staticmethod
+    def _on_event(event, **_):
+        if event == "/jax/compilation_cache/cache_hits" and _Clock.current is not None:
+            _Clock.current.hits += 1
+
+    def phase(self, name: str, start: float):
+        self.phases[name] = (start, time.perf_counter())
+
+    def compiling(self, lo=-math.inf, hi=math.inf) -> float:
+        """Seconds spent compiling within [lo, hi] (nested spans counted once)."""
+        total, reach = 0.0, -math.inf
+        for a, b in sorted(self.spans):
+            a, b = max(a, lo, reach), min(b, hi)
+            if b > a:
+                total += b - a
+                reach = b
+        return total
+
+    def report(self) -> str:
+        wall = time.perf_counter() - self.start
+        parts = [("import", self.phases["import"][1] - self.start)]
+        for name in ("simulate", "movie"):
+            if name in self.phases:
+                a, b = self.phases[name]
+                parts.append((name, b - a - self.compiling(a, b)))
+        compiled = self.compiling(self.phases["import"][1])
+        parts.insert(1, ("compile", compiled))
+        parts.append(("other", wall - sum(p for _, p in parts)))
+        text = ", ".join(f"{name} {seconds:.2f}" for name, seconds in parts)
+        plural = "s" if self.hits != 1 else ""
+        cached = f" ({self.hits} program{plural} from the cache)" if self.hits else ""
+        return f"{wall:.1f} s wall: {text}{cached}"
+
+
+# ----------------------------------------------------------------------------------
+# The run.
 
 
 def _make_scene(name: str, params: dict, multipliers: str | None):
     import particlejax as pj
 
-    factory = getattr(pj.scenes, name)
-    signature = inspect.signature(factory)
-    unknown = [k for k in params if k not in signature.parameters]
-    if unknown:
-        accepted = ", ".join(signature.parameters)
-        raise UsageError(
-            f"particlejax run: error: {name} has no parameter {unknown[0]!r}; "
-            f"its parameters: {accepted}"
-        )
-    if multipliers is None and name in CG_SCENES:
-        multipliers = "cg"
-    make = {"auto": "Auto", "dense": "Dense", "cg": "CG", "tridiagonal": "Tridiagonal"}
     try:
-        scene, state0 = factory(**params)
+        scene, state0 = getattr(pj.scenes, name)(**params)
         if multipliers is not None:
-            solver = getattr(pj, make[multipliers])()
+            solver = getattr(pj, multiplier_solvers()[multipliers])()
             scene = pj.Scene(
-                scene.mass, scene.forces, scene.constraints, scene.feedback, solver
+                scene.mass,
+                scene.forces,
+                scene.constraints,
+                scene.feedback,
+                multipliers=solver,
             )
+        # The API's structural checks (say, Tridiagonal on a scene that is not a
+        # chain), before anything compiles.
+        scene.check_state(state0)
     except (TypeError, ValueError) as e:
         raise UsageError(f"particlejax run: error: {name}: {e}") from None
     return scene, state0
 
 
-def _solver(name: str, rtol: float, atol: float):
+def _solver(name: str, rtol: float | None, atol: float | None):
     import diffrax
 
     import particlejax as pj
@@ -269,35 +630,66 @@ def _solver(name: str, rtol: float, atol: float):
     path, adaptive = SOLVERS[name]
     module, cls = path.split(".")
     solver = getattr(pj if module == "particlejax" else diffrax, cls)()
-    controller = diffrax.PIDController(rtol=rtol, atol=atol) if adaptive else None
+    controller = (
+        diffrax.PIDController(
+            rtol=RTOL if rtol is None else rtol, atol=ATOL if atol is None else atol
+        )
+        if adaptive
+        else None
+    )
     return solver, controller
 
 
-def run(args) -> int:
+def run(args, clock: _Clock | None = None) -> int:
     """`particlejax run`: simulate, summarise, write the movie."""
+    clock = clock or _Clock()
+    _check_options(args)
     out = _check_out(args)
     _, t1_default, dt_default, trail = SCENES[args.scene]
     t1 = args.t1 or t1_default
     dt = args.dt or dt_default
     if dt >= t1:
-        raise UsageError(
-            f"particlejax run: error: --dt {dt:g} must be smaller than --t1 {t1:g}"
-        )
+        _refuse(f"--dt {dt:g} must be smaller than --t1 {t1:g}")
+    params = _scene_params(args.scene, args.param)
+    fps = args.fps or 25.0
+    speed = args.speed or 1.0
+    _check_movie_tools(out)
+    t1 = _whole_steps(args, t1, dt)
+    cache = cache_dir(args)
+    if cache is not None and "equinox" not in sys.modules:
+        # JAX never stores a program with a host callback in its persistent cache,
+        # and diffrax checks the sign of (t1 - t0) * dt0 with eqx.error_if, a
+        # callback once t0, t1 and dt are traced, as pj.simulate passes them: so
+        # the rollout would compile afresh every run. "nan" turns equinox's checks
+        # into NaN, no callback; the CLI has checked those signs already, and a
+        # rollout's own failures reach it as pj.simulate's status codes, not
+        # through error_if. (Read once, when equinox is first imported.)
+        os.environ.setdefault("EQX_ON_ERROR", "nan")
 
     import jax
 
     jax.config.update("jax_enable_x64", not args.float32)
+    if cache is not None:
+        jax.config.update("jax_compilation_cache_dir", cache)
+        # Every program, not only those over JAX's default second of compiling:
+        # the run is many small programs besides the rollout.
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     import numpy as np
 
     import particlejax as pj
-    from particlejax import plot
+    import particlejax.integrate  # noqa: F401  (the import phase, timed as such)
 
-    scene, state0 = _make_scene(args.scene, dict(args.param), args.multipliers)
+    if out is not None:
+        from particlejax import plot
+    clock.phase("import", clock.start)
+    clock.listen()
+
+    scene, state0 = _make_scene(args.scene, params, args.multipliers)
     solver, controller = _solver(args.solver, args.rtol, args.atol)
     steps = math.ceil(t1 / dt)
     # Rows at four times the movie's frame rate: plenty for the frames and the
     # summary, without keeping every step of a long run.
-    save_every = max(1, int(args.speed / (4 * args.fps * dt)))
+    save_every = max(1, int(speed / (4 * fps * dt)))
     progress = (
         args.progress
         if args.progress is not None
@@ -329,41 +721,49 @@ def run(args) -> int:
             file=sys.stderr,
         )
         return 1
-    wall = time.perf_counter() - start
-
     c = float(np.max(pj.violation(scene, traj)[0]))
     e = np.asarray(pj.energy(scene, traj))
     peak = float(np.max(np.asarray(pj.kinetic_energy(scene, traj))))
+    clock.phase("simulate", start)
     drift = float(np.max(np.abs(e - e[0])))
     relative = f" ({drift / peak:.1e} of the peak kinetic energy)" if peak > 0 else ""
     taken = int(traj.status.steps)
+    how = args.solver
+    if scene.constraints:
+        how += f", multipliers {type(scene.resolved(state0.d).multipliers).__name__}"
     summary = (
-        f"{args.scene}: {taken} steps ({args.solver}), {t1:g} s simulated in "
-        f"{wall:.2f} s wall (compile included), max |C| {c:.2e}, energy drift "
-        f"{drift:.2e}{relative}"
+        f"{args.scene}: {taken} steps ({how}), "
+        f"{t1:g} s simulated, max |C| {c:.2e}, energy drift {drift:.2e}{relative}"
     )
     if out is not None:
-        plot.animate(scene, traj, out, fps=args.fps, speed=args.speed, trail=trail)
+        start = time.perf_counter()
+        plot.animate(scene, traj, out, fps=fps, speed=speed, trail=trail)
+        clock.phase("movie", start)
         summary += f" -> {out}"
-    print(summary)
+    print(f"{summary}; {clock.report()}")
     return 0
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the `particlejax` console script; returns the exit code."""
+    clock = _Clock()
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv and argv[0] in ("bench", "fit"):
         return _delegate(argv[0], argv[1:])
     parser = build_parser()
     try:
         try:
-            args = parser.parse_args(argv)
+            args, extra = parser.parse_known_args(argv)
         except SystemExit as e:  # --help
             return int(e.code or 0)
+        if extra:  # named by the command they were given to
+            command = parser.run if args.command == "run" else parser
+            command.options = parser.options
+            command.error(f"unrecognized arguments: {' '.join(extra)}")
         if args.command is None:
             parser.print_help(sys.stderr)
             return 2
-        return run(args)
+        return run(args, clock)
     except UsageError as e:
         print(e, file=sys.stderr)
         return 2
