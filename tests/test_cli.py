@@ -195,21 +195,29 @@ def test_the_run_without_a_movie_needs_no_matplotlib():
     assert "10 steps" in out.stdout
 
 
-def test_the_bench_without_scipy_fails_before_running(tmp_path):
+@pytest.mark.parametrize(
+    "blocked, argv, message",
+    [
+        ("scipy", ["--quick"], "the work-precision section needs scipy"),
+        ("matplotlib", ["--only", "drift"], "the charts need matplotlib"),
+    ],
+)
+def test_the_bench_without_a_tool_fails_before_running(
+    blocked, argv, message, tmp_path
+):
     out = script(
         f"""
         import sys
-        sys.modules["scipy"] = None
+        sys.modules[{blocked!r}] = None
         from particlejax import cli
-        code = cli.main(["bench", "--quick", "--out", {str(tmp_path)!r}])
+        code = cli.main(["bench", *{argv!r}, "--out", {str(tmp_path)!r}])
         print(code, "jax" in sys.modules)
         """
     )
     assert out.stdout.split() == ["2", "False"]
-    assert out.stderr.startswith(
-        "particlejax bench: the work-precision section needs scipy"
-    )
-    assert "--only stability drift perf" in out.stderr
+    assert out.stderr.startswith(f"particlejax bench: {message}")
+    fix = "--only stability drift perf" if blocked == "scipy" else "--no-charts"
+    assert fix in out.stderr and len(out.stderr.strip().splitlines()) == 1
 
 
 def test_bench_help_calls_itself_particlejax_bench():

@@ -109,15 +109,29 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     prog = prog or "python -m particlejax.bench"
     args = _parser(prog).parse_args(argv)
     sections = args.only or SECTIONS
-    if "wp" in sections and importlib.util.find_spec("scipy") is None:
-        # Before anything runs: its references (solve_ivp, ellipk) are scipy's.
-        print(
-            f"{prog}: the work-precision section needs scipy "
-            "(its reference solutions), which this install lacks: pip install "
-            "'particlejax[bench]', or run the others: --only stability drift perf",
-            file=sys.stderr,
+    # Before anything runs, not after it: what the sections asked for need.
+    needs = []
+    if "wp" in sections:
+        needs.append(
+            (
+                "scipy",
+                "the work-precision section needs scipy (its reference solutions)",
+                "pip install 'particlejax[bench]', or run the others: "
+                "--only stability drift perf",
+            )
         )
-        return 2
+    if not args.no_charts:
+        needs.append(
+            (
+                "matplotlib",
+                "the charts need matplotlib",
+                "reinstall particlejax, or pass --no-charts",
+            )
+        )
+    for module, what, fix in needs:
+        if importlib.util.find_spec(module) is None:
+            print(f"{prog}: {what}, which this install lacks: {fix}", file=sys.stderr)
+            return 2
 
     import jax
 
