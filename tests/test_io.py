@@ -140,6 +140,7 @@ def test_object_arrays_are_refused_without_unpickling(tmp_path, rollout):
     path = tmp_path / "evil.npz"
     meta = {"format": "particlejax.trajectory", "version": 1}
     meta["shapes"] = {"t": [1], "q": [1, 1, 2], "v": [1, 1, 2]}
+    meta.update(dtype="float64", status=None, scene=None)
     evil = np.empty(1, dtype=object)
     evil[0] = Payload()
     np.savez(
