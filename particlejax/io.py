@@ -1066,13 +1066,17 @@ def _run(directory, manifest, scene, state0, grid, dt, simulate_kwargs) -> dict:
         kwargs = dict(simulate_kwargs)
         if k > 0:
             kwargs["manifold_tol"] = math.inf
+        controller = diffrax.StepTo(grid[a : b + 1])
+        # The ends as the controller holds them (float32 without x64), as one
+        # whole run holds its grid.
+        ts = np.asarray(controller.ts)
         part = simulate(
             scene,
             state,
-            float(grid[b]),
+            float(ts[-1]),
             dt,
-            t0=float(grid[a]),
-            stepsize_controller=diffrax.StepTo(grid[a : b + 1]),
+            t0=float(ts[0]),
+            stepsize_controller=controller,
             save_every=save_every,
             throw=False,
             **kwargs,

@@ -8,12 +8,19 @@ per distinct length.
 from __future__ import annotations
 
 import json
+import os
 import pickle
+import stat
+import tempfile
 
+import diffrax
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 import particlejax as pj
 from particlejax import io
@@ -245,10 +252,7 @@ def test_streamed_rollout_equals_one_run(tmp_path, chain, rollout):
     )
     assert int(status.code) == OK and int(status.steps) == 100
     streamed = pj.load(tmp_path / "r")
-    assert len(streamed) == len(rollout)
-    np.testing.assert_allclose(streamed.t, rollout.t, rtol=0, atol=1e-14)
-    np.testing.assert_allclose(streamed.q, rollout.q, rtol=0, atol=1e-12)
-    np.testing.assert_allclose(streamed.v, rollout.v, rtol=0, atol=1e-11)
+    _equal(streamed, rollout)
     manifest = json.loads((tmp_path / "r" / "manifest.json").read_text())
     assert [c["rows"] for c in manifest["chunks"]] == [6, 5, 5, 5]
 
@@ -339,3 +343,152 @@ def test_simulate_to_file_checks_its_arguments(tmp_path, chain):
         pj.simulate_to_file(scene, state0, "1", DT, tmp_path, chunk_steps=10)
     with pytest.raises(ValueError, match="t1"):
         pj.simulate_to_file(scene, state0, 0.0, DT, tmp_path, chunk_steps=10)
+
+
+# ---------------------------------------------------------------- one grid
+
+
+def _simulate_equals_file(scene, state0, t1, dt, path, chunk_steps, save_every, **kw):
+    """The directory written by simulate_to_file equals pj.simulate bit for bit."""
+    status = pj.simulate_to_file(
+        scene,
+        state0,
+        t1,
+        dt,
+        path,
+        chunk_steps=chunk_steps,
+        save_every=save_every,
+        **kw,
+    )
+    one = pj.simulate(scene, state0, t1, dt, save_every=save_every, **kw)
+    _equal(pj.load(path), one)
+    assert int(status.steps) == int(one.status.steps)
+    assert float(status.t) == float(one.status.t)
+    assert float(one.t[-1]) == float(jnp.asarray(t1, one.t.dtype))
+    return one
+
+
+@pytest.mark.parametrize(
+    "links, t1, chunk_steps, save_every", [(2, 0.646, 100, 1), (8, 2.035, 500, 5)]
+)
+def test_streamed_rollout_is_simulate_bit_for_bit(
+    tmp_path, links, t1, chunk_steps, save_every
+):
+    """The issue's cases: chain(2) to t1 = 0.646 took 647 steps (the last chunk's
+    step count recomputed in floats rounded up), chain(8) to 2.035 had rows at
+    wrong times; every chunk now steps to its slice of simulate's one grid."""
+    scene, state0 = pj.scenes.chain(links)
+    one = _simulate_equals_file(
+        scene, state0, t1, 1e-3, tmp_path / "r", chunk_steps, save_every
+    )
+    assert int(one.status.steps) == round(t1 / 1e-3)
+
+
+@settings(max_examples=4, deadline=None, derandomize=True)
+@given(
+    steps=st.integers(3, 40),
+    dt=st.sampled_from([1e-3, 7e-3, 0.01, 1 / 30]),
+    save_every=st.integers(1, 3),
+    chunks_of=st.integers(1, 6),
+)
+def test_streamed_rollout_is_simulate_for_any_whole_t1(
+    steps, dt, save_every, chunks_of
+):
+    scene, state0 = pj.scenes.spring()
+    with tempfile.TemporaryDirectory() as directory:
+        _simulate_equals_file(
+            scene,
+            state0,
+            steps * dt,
+            dt,
+            directory,
+            save_every * chunks_of,
+            save_every,
+        )
+
+
+def test_streamed_rollout_is_simulate_in_float32(tmp_path):
+    with jax.enable_x64(False):
+        scene, state0 = pj.scenes.spring()
+        one = _simulate_equals_file(scene, state0, 0.061, 1e-3, tmp_path, 21, 3)
+        assert one.q.dtype == jnp.float32
+
+
+def test_t1_that_is_not_whole_is_refused_as_simulate_does(tmp_path, chain):
+    scene, state0 = chain
+    with pytest.raises(ValueError, match="t1") as simulate_error:
+        pj.simulate(scene, state0, 1.0005, DT)
+    with pytest.raises(ValueError, match="t1") as file_error:
+        pj.simulate_to_file(scene, state0, 1.0005, DT, tmp_path, chunk_steps=10)
+    assert str(file_error.value) == str(simulate_error.value)
+    assert not list(tmp_path.iterdir())  # refused before anything is written
+
+
+# ---------------------------------------------------------------- resume
+
+
+def test_resume_compares_what_determines_the_rollout(tmp_path, chain):
+    """Another ODE solver, state0 or multiplier solver is refused by name; the
+    default solver passed explicitly is the default (was: Euler after RK4 and
+    another state0 accepted, RK4() after the default refused)."""
+    scene, state0 = chain
+    path, kwargs = tmp_path / "r", dict(chunk_steps=25, save_every=5)
+    pj.simulate_to_file(scene, state0, 0.5, DT, path, **kwargs)
+    mtime = (path / "chunk-00000.npz").stat().st_mtime_ns
+    status = pj.simulate_to_file(
+        scene, state0, 0.5, DT, path, solver=pj.RK4(), **kwargs
+    )
+    assert int(status.steps) == 50
+    assert (path / "chunk-00000.npz").stat().st_mtime_ns == mtime  # nothing rerun
+
+    other = tmp_path / "rk4"
+    pj.simulate_to_file(scene, state0, 0.5, DT, other, solver=pj.RK4(), **kwargs)
+    with pytest.raises(ValueError, match="another rollout.*solver"):
+        pj.simulate_to_file(
+            scene, state0, 0.5, DT, other, solver=diffrax.Euler(), **kwargs
+        )
+    moved = pj.State(state0.q, state0.v.at[0, 0].add(1e-9))
+    with pytest.raises(ValueError, match="another rollout.*state0"):
+        pj.simulate_to_file(scene, moved, 0.5, DT, path, **kwargs)
+    for multipliers in (pj.Dense(), pj.CG()):
+        changed = eqx.tree_at(lambda s: s.multipliers, scene, multipliers)
+        with pytest.raises(ValueError, match="another rollout.*scene"):
+            pj.simulate_to_file(changed, state0, 0.5, DT, path, **kwargs)
+    # What does not change the rows (a progress bar) is not compared.
+    pj.simulate_to_file(scene, state0, 0.5, DT, path, progress=False, **kwargs)
+
+
+def test_resume_removes_what_a_killed_writer_left(tmp_path, chain):
+    scene, state0 = chain
+    path, kwargs = tmp_path / "r", dict(chunk_steps=25, save_every=5)
+    pj.simulate_to_file(scene, state0, 0.5, DT, path, **kwargs)
+    (path / ".chunk-00002.npz.0a1b2c.tmp").write_bytes(b"half a chunk")
+    (path / ".manifest.json.ffee00.tmp").write_bytes(b"{")
+    (path / "chunk-00002.npz").write_bytes(b"unlisted")
+    (path / "notes.txt").write_text("the user's own file")
+    pj.simulate_to_file(scene, state0, 0.5, DT, path, **kwargs)
+    names = sorted(p.name for p in path.iterdir())
+    assert names == [
+        ".lock",
+        "chunk-00000.npz",
+        "chunk-00001.npz",
+        "manifest.json",
+        "notes.txt",
+    ]
+
+
+@pytest.mark.parametrize("umask", [0o002, 0o022, 0o077])
+def test_files_take_the_umask(tmp_path, rollout, chain, umask):
+    old = os.umask(umask)
+    try:
+        pj.save(tmp_path / "run.npz", rollout)
+        scene, state0 = chain
+        pj.simulate_to_file(scene, state0, 0.5, DT, tmp_path / "r", chunk_steps=25)
+    finally:
+        os.umask(old)
+    for file in (
+        tmp_path / "run.npz",
+        tmp_path / "r" / "manifest.json",
+        tmp_path / "r" / "chunk-00001.npz",
+    ):
+        assert stat.S_IMODE(file.stat().st_mode) == 0o666 & ~umask, file

@@ -14,11 +14,11 @@ import subprocess
 import sys
 from pathlib import Path
 
+import _io_kill as kill
 import diffrax
 import numpy as np
 import pytest
 
-import _io_kill as kill
 import particlejax as pj
 from particlejax import io
 from particlejax.integrate import time_grid
@@ -84,7 +84,7 @@ def test_killed_writers_resume_to_one_run(tmp_path, monkeypatch):
         # What a kill leaves is a prefix of the one run: no lost or mixed rows.
         part = pj.load(directory)
         rows = len(part)
-        for name, x in zip("tqv", (t, q, v)):
+        for name, x in zip("tqv", (t, q, v), strict=True):
             np.testing.assert_array_equal(np.asarray(getattr(part, name)), x[:rows])
         # The lock of the killed writer does not block; its leftovers are removed.
         status = pj.simulate_to_file(
@@ -102,7 +102,7 @@ def test_killed_writers_resume_to_one_run(tmp_path, monkeypatch):
         )
         assert _leftovers(directory) == (0, 0)
         whole = pj.load(directory)
-        for name, x in zip("tqv", (t, q, v)):
+        for name, x in zip("tqv", (t, q, v), strict=True):
             np.testing.assert_array_equal(np.asarray(getattr(whole, name)), x)
         figures["identical"] += 1
     print("kill/resume:", figures)
