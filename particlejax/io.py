@@ -669,6 +669,16 @@ def _check_manifest(file: Path, m) -> None:
     _expect(file, m["d"] in (2, 3), f"d {m['d']} is not 2 or 3")
     _expect(file, m.get("dtype") in _FLOATS, f"dtype {m.get('dtype')!r}")
     _expect(file, isinstance(m.get("rollout"), str), "no rollout id")
+    _expect(
+        file,
+        round((m["t1"] - m["t0"]) / m["dt"]) == m["steps"],
+        f"steps {m['steps']} is not (t1 - t0) / dt",
+    )
+    _expect(
+        file,
+        m["rollout"] == _rollout_id({k: m.get(k) for k in _SETTINGS}),
+        "the settings differ from those its rollout id was made of",
+    )
     _check_status_meta(file, m.get("status"))
     chunks = m.get("chunks")
     _expect(file, isinstance(chunks, list), "no list of chunks")
@@ -859,9 +869,20 @@ def _settings(scene, state0, t0, t1, dt, steps, chunk_steps, save_every, kwargs)
         "solver": _digest(solver),
         "options": _digest(dict(sorted(options.items()))),
     }
-    text = json.dumps(settings, sort_keys=True).encode()
-    settings["rollout"] = hashlib.sha256(text).hexdigest()
+    settings["rollout"] = _rollout_id(settings)
     return settings
+
+
+_SETTINGS = (
+    "format", "version", "t0", "t1", "dt", "steps", "chunk_steps", "save_every",
+    "n", "d", "dtype", "scene", "state0", "solver", "options",
+)  # fmt: skip
+
+
+def _rollout_id(settings: dict) -> str:
+    """The digest of a rollout's settings (all but "rollout" itself)."""
+    text = json.dumps({k: settings[k] for k in _SETTINGS}, sort_keys=True)
+    return hashlib.sha256(text.encode()).hexdigest()
 
 
 # ---------------------------------------------------------------- one writer

@@ -12,6 +12,7 @@ so a trial costs a fork rather than a compilation; that a chunk of the real
 `pj.simulate` equals the same steps of one run is tested in tests/test_io.py.
 
     python tests/_io_kill.py WORKDIR KILLS SEED
+    python tests/_io_kill.py hold DIRECTORY    (a writer paused mid-rollout)
 """
 
 from __future__ import annotations
@@ -64,12 +65,12 @@ def problem():
     return pj.Scene(np.ones(2)), pj.State(q, np.array([[0.1, 0.0], [0.0, -0.2]]))
 
 
-def write(directory: Path, t1: float = T1) -> None:
+def write(directory: Path, t1: float = T1, simulate=standin) -> None:
     """One writer's work: the rollout in `directory`, resumed."""
     import particlejax as pj
     from particlejax import io
 
-    io.simulate = standin
+    io.simulate = simulate
     scene, state0 = problem()
     pj.simulate_to_file(
         scene,
@@ -162,5 +163,26 @@ def _complete(directory: Path) -> bool:
     return status.get("steps") == manifest.get("steps")
 
 
+def hold(directory: Path) -> None:
+    """A writer that stops after its first chunk until a line comes on stdin."""
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    calls = []
+
+    def paused(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 2:  # chunk 0 is on disk
+            print("writing", flush=True)
+            sys.stdin.readline()
+        return standin(*args, **kwargs)
+
+    write(directory, simulate=paused)
+    print("done", flush=True)
+
+
 if __name__ == "__main__":
-    main(Path(sys.argv[1]), int(sys.argv[2]), int(sys.argv[3]))
+    if sys.argv[1] == "hold":
+        hold(Path(sys.argv[2]))
+    else:
+        main(Path(sys.argv[1]), int(sys.argv[2]), int(sys.argv[3]))

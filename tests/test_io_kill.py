@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -58,12 +59,9 @@ def _leftovers(directory: Path) -> tuple[int, int]:
 
 
 def test_killed_writers_resume_to_one_run(tmp_path, monkeypatch):
-    root = Path(__file__).resolve().parents[1]
-    env = dict(os.environ, OPENBLAS_NUM_THREADS="1", JAX_ENABLE_X64="1")
-    env["PYTHONPATH"] = os.pathsep.join([str(root), env.get("PYTHONPATH", "")])
     subprocess.run(
         [sys.executable, str(Path(kill.__file__)), str(tmp_path), str(KILLS), "0"],
-        env=env,
+        env=_env(),
         check=True,
         timeout=300,
     )
@@ -108,3 +106,62 @@ def test_killed_writers_resume_to_one_run(tmp_path, monkeypatch):
     print("kill/resume:", figures)
     assert figures["kills"] == KILLS and figures["mid_run"] >= KILLS // 2
     assert figures["identical"] >= KILLS - 2
+
+
+def _env():
+    root = Path(__file__).resolve().parents[1]
+    env = dict(os.environ, OPENBLAS_NUM_THREADS="1", JAX_ENABLE_X64="1")
+    env["PYTHONPATH"] = os.pathsep.join([str(root), env.get("PYTHONPATH", "")])
+    return env
+
+
+def _paused_writer(directory: Path) -> subprocess.Popen:
+    """A writer process holding `directory`, paused after its first chunk."""
+    writer = subprocess.Popen(
+        [sys.executable, str(Path(kill.__file__)), "hold", str(directory)],
+        env=_env(),
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    assert writer.stdout.readline() == "writing\n"
+    return writer
+
+
+def test_a_second_writer_is_refused(tmp_path, monkeypatch):
+    """Two processes, two scenes, one directory: the second is refused while the
+    first writes (was: both finished "OK" with rows of both mixed), the first
+    finishes its own rollout, and a writer killed mid-run leaves no stale lock."""
+    monkeypatch.setattr(io, "simulate", kill.standin)
+    _, state0 = kill.problem()
+    heavier = pj.Scene(2 * np.ones(2))
+    kwargs = dict(chunk_steps=kill.CHUNK_STEPS, save_every=kill.SAVE_EVERY)
+    directory = tmp_path / "run"
+    first = _paused_writer(directory)
+    try:
+        with pytest.raises(
+            pj.FileError, match=f"another process \\(pid {first.pid}\\)"
+        ):
+            pj.simulate_to_file(heavier, state0, kill.T1, kill.DT, directory, **kwargs)
+        with pytest.raises(pj.FileError, match="another process"):
+            pj.simulate_to_file(
+                heavier, state0, kill.T1, kill.DT, directory, resume=False, **kwargs
+            )
+        out, _ = first.communicate("go on\n", timeout=120)
+    finally:
+        first.kill()
+    assert first.returncode == 0 and out == "done\n"
+    t, q, v = _reference()
+    whole = pj.load(directory)
+    for name, x in zip("tqv", (t, q, v), strict=True):
+        np.testing.assert_array_equal(np.asarray(getattr(whole, name)), x)
+
+    # A writer killed while it holds the directory does not block the next one.
+    other = tmp_path / "other"
+    killed = _paused_writer(other)
+    killed.send_signal(signal.SIGKILL)
+    killed.wait(timeout=60)
+    status = pj.simulate_to_file(
+        heavier, state0, kill.T1, kill.DT, other, resume=False, **kwargs
+    )
+    assert int(status.code) == pj.state.OK
