@@ -56,6 +56,8 @@ resume.
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 import hashlib
 import json
 import math
@@ -806,32 +808,54 @@ _ADDRESS = re.compile(r" at 0x[0-9a-fA-F]+")
 
 
 def _update(h, x, depth: int = 0) -> None:
-    """Feed `x` (a pytree of arrays, numbers, strings and functions) to the hash
-    `h` by value: the tree's structure, then every leaf's dtype, shape and bytes.
-    A function counts by its module, name and code, and the numbers it closes
-    over (code that calls another function is compared by that function's name)."""
-    leaves, treedef = jax.tree_util.tree_flatten(x)
-    h.update(_ADDRESS.sub("", str(treedef)).encode())
-    for leaf in leaves:
-        if eqx.is_array(leaf) or isinstance(leaf, (np.ndarray, np.generic)):
-            a = np.asarray(leaf)
-            h.update(f"|{a.dtype}{a.shape}|".encode())
-            h.update(np.ascontiguousarray(a).tobytes())
-        elif callable(leaf) and depth < 4:
-            name = getattr(leaf, "__qualname__", type(leaf).__qualname__)
-            h.update(f"|fn {getattr(leaf, '__module__', '')}.{name}|".encode())
-            code = getattr(leaf, "__code__", None)
-            if code is not None:
-                h.update(code.co_code)
-                h.update(_ADDRESS.sub("", repr(code.co_consts)).encode())
-            for cell in getattr(leaf, "__closure__", None) or ():
-                try:
-                    _update(h, cell.cell_contents, depth + 1)
-                except ValueError:  # an empty cell
-                    pass
-            _update(h, getattr(leaf, "__defaults__", None), depth + 1)
-        else:
-            h.update(f"|{_ADDRESS.sub('', repr(leaf))}|".encode())
+    """Feed `x` to the hash `h` by value: a module's (or dataclass's) type and
+    every field, static ones included; containers item by item; an array's dtype,
+    shape and bytes; a function's module, name and code, and what it closes over
+    (code that calls another function counts that function by name)."""
+    put = lambda text: h.update(f"|{text}|".encode())
+    if depth > 64:
+        put("...")
+    elif dataclasses.is_dataclass(x) and not isinstance(x, type):
+        put(f"{type(x).__module__}.{type(x).__qualname__}")
+        for field in dataclasses.fields(x):
+            put(field.name)
+            _update(h, getattr(x, field.name, None), depth + 1)
+    elif isinstance(x, (list, tuple)):
+        put(f"{type(x).__name__} {len(x)}")
+        for item in x:
+            _update(h, item, depth + 1)
+    elif isinstance(x, dict):
+        put(f"dict {len(x)}")
+        for key in sorted(x, key=repr):
+            put(repr(key))
+            _update(h, x[key], depth + 1)
+    elif eqx.is_array(x) or isinstance(x, (np.ndarray, np.generic)):
+        a = np.asarray(x)
+        put(f"{a.dtype}{a.shape}")
+        h.update(np.ascontiguousarray(a).tobytes())
+    elif isinstance(x, (str, bytes, int, float, complex, type(None), type)):
+        put(repr(x))
+    elif isinstance(x, functools.partial):
+        put("partial")
+        _update(h, (x.func, x.args, x.keywords), depth + 1)
+    elif callable(x):
+        put(f"{getattr(x, '__module__', '')}.{getattr(x, '__qualname__', '')}")
+        code = getattr(x, "__code__", None)
+        if code is not None:
+            h.update(code.co_code)
+            put(_ADDRESS.sub("", repr(code.co_consts)))
+            cells = [c.cell_contents for c in x.__closure__ or () if _full(c)]
+            _update(h, (cells, x.__defaults__, x.__kwdefaults__), depth + 1)
+        _update(h, getattr(x, "__self__", None), depth + 1)  # a bound method's
+    else:
+        put(f"{type(x).__qualname__} {_ADDRESS.sub('', repr(x))}")
+
+
+def _full(cell) -> bool:
+    try:
+        return cell.cell_contents is not cell  # read it: an empty cell raises
+    except ValueError:
+        return False
 
 
 def _digest(x) -> str:

@@ -492,3 +492,21 @@ def test_files_take_the_umask(tmp_path, rollout, chain, umask):
         tmp_path / "r" / "chunk-00001.npz",
     ):
         assert stat.S_IMODE(file.stat().st_mode) == 0o666 & ~umask, file
+
+
+def test_the_rollout_id_counts_functions_and_solver_settings_by_value():
+    """Scenes that differ only in a Potential's function, and ODE solvers that differ
+    only in a setting, are other rollouts; equal ones built twice are the same."""
+    state0 = pj.State(jnp.zeros((2, 2)))
+
+    def settings(U, solver=None):
+        scene = pj.Scene(jnp.ones(2), (pj.Potential(U),))
+        return io._settings(scene, state0, 0.0, 1.0, 0.1, 10, 5, 1, {"solver": solver})
+
+    square = settings(lambda q, m: jnp.sum(q**2))
+    assert square == settings(lambda q, m: jnp.sum(q**2))
+    assert square["scene"] != settings(lambda q, m: jnp.sum(q**3))["scene"]
+    assert square == settings(lambda q, m: jnp.sum(q**2), pj.RK4())
+    loose = settings(lambda q, m: jnp.sum(q**2), diffrax.Kvaerno5())
+    tight = diffrax.Kvaerno5(root_finder=diffrax.VeryChord(rtol=1e-9, atol=1e-9))
+    assert loose["solver"] != settings(lambda q, m: jnp.sum(q**2), tight)["solver"]
