@@ -711,9 +711,7 @@ def _check_manifest(file: Path, m) -> None:
         bool(chunks) == (m["status"] is not None),
         "a status without chunks, or chunks without a status",
     )
-    if chunks and m["status"]["code"] != OK:
-        pass  # a failed rollout ends at its last chunk
-    elif chunks:
+    if chunks and m["status"]["code"] == OK:  # a failed rollout stops earlier
         _expect(
             file,
             m["status"]["steps"] == chunks[-1]["end_step"],

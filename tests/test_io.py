@@ -13,6 +13,7 @@ import pickle
 import stat
 import tempfile
 
+import _io_kill as kill
 import diffrax
 import equinox as eqx
 import jax
@@ -478,12 +479,14 @@ def test_resume_removes_what_a_killed_writer_left(tmp_path, chain):
 
 
 @pytest.mark.parametrize("umask", [0o002, 0o022, 0o077])
-def test_files_take_the_umask(tmp_path, rollout, chain, umask):
+def test_files_take_the_umask(tmp_path, monkeypatch, rollout, umask):
+    """(was: 0o600 whatever the umask, from tempfile)"""
+    monkeypatch.setattr(io, "simulate", kill.standin)  # the files, not the physics
+    scene, state0 = kill.problem()
     old = os.umask(umask)
     try:
         pj.save(tmp_path / "run.npz", rollout)
-        scene, state0 = chain
-        pj.simulate_to_file(scene, state0, 0.5, DT, tmp_path / "r", chunk_steps=25)
+        pj.simulate_to_file(scene, state0, 0.05, DT, tmp_path / "r", chunk_steps=2)
     finally:
         os.umask(old)
     for file in (
