@@ -50,6 +50,7 @@ _EXPORTS = {
     "RK4": "integrate",
     "SimulationError": "integrate",
     "simulate": "integrate",
+    "FileError": "io",
     "load": "io",
     "save": "io",
     "simulate_to_file": "io",
@@ -127,7 +128,7 @@ if TYPE_CHECKING:  # the same names, for type checkers and editors
     from .fit import fit
     from .forces import Drag, Force, Gravity, NBodyGravity, Potential, Springs
     from .integrate import RK4, SimulationError, simulate
-    from .io import load, save, simulate_to_file
+    from .io import FileError, load, save, simulate_to_file
     from .multipliers import (
         CG,
         Auto,
