@@ -37,7 +37,7 @@ from .integrate import simulate
 from .scene import Scene
 from .state import State, Trajectory
 
-__all__ = ["fit", "main"]
+__all__ = ["FitResult", "fit", "main"]
 
 
 # ---------------------------------------------------------------------------
@@ -101,32 +101,48 @@ def _t1_for(t0: float, k: int, dt: float) -> float:
     return t1
 
 
-def _frames(t: np.ndarray, dt: float | None, substeps: int):
+def _frames(t: np.ndarray, dt: float | None, substeps: int, eps: float):
     """(dt, k, every): the step, the observed frames as step numbers k (T,), and the
-    stride of a rollout that saves every frame (the gcd of the gaps)."""
+    stride of a rollout that saves every frame (the gcd of the gaps).
+
+    eps: the resolution of the frame times' dtype. Float32 times are never exact
+    multiples of dt, so a frame matches step k when |t - t0 - k dt| is within a few
+    ulps of the latest time: 16 eps max|t| (at least 1e-6 dt, at most 0.05 dt).
+    """
     if t.ndim != 1 or t.size < 2:
         raise ValueError(
             f"observed.t: needs at least 2 frames, got shape {tuple(t.shape)}"
         )
+    t = t.astype(np.float64)
     if not np.all(np.isfinite(t)):
         raise ValueError("observed.t: frame times must be finite")
     gaps = np.diff(t)
     if np.any(gaps < 0):
         raise ValueError("observed.t: frame times must not decrease")
+    scale = float(np.max(np.abs(t)))
+    tol = lambda dt: min(0.05, max(1e-6, 16 * eps * scale / dt))
     if dt is None:
         spacing = float(np.min(gaps[gaps > 0])) if np.any(gaps > 0) else 0.0
         if spacing <= 0:
             raise ValueError("observed.t: all frames are at one time")
         dt = spacing / substeps
+        # One gap carries the rounding of two times; the grid step that fits every
+        # frame (least squares over the step numbers) carries it once over the span.
+        k = np.rint((t - t[0]) / dt)
+        if np.max(np.abs((t - t[0]) / dt - k)) <= tol(dt):
+            dt = float(np.sum(k * (t - t[0])) / np.sum(k * k))
+    dt = float(dt)
     k_float = (t - t[0]) / dt
     k = np.rint(k_float).astype(np.int64)
-    if np.max(np.abs(k_float - k)) > 1e-6:
+    off = float(np.max(np.abs(k_float - k)))
+    if off > tol(dt):
         raise ValueError(
             f"dt: the observed frame times are not whole multiples of dt = {dt:g} "
-            "after the first frame; pass a dt that divides the frame spacing"
+            f"after the first frame (a frame falls {off:.3g} steps off the grid); "
+            "pass a dt that divides the frame spacing"
         )
     every = int(np.gcd.reduce(np.diff(k)[np.diff(k) > 0]))
-    return float(dt), k, every
+    return dt, k, every
 
 
 def _velocity_estimate(q: np.ndarray, t: np.ndarray) -> np.ndarray:
@@ -152,13 +168,62 @@ def _finite_or_inf(value, *arrays):
     return jnp.where(ok, value, jnp.inf)
 
 
+class _Leaf:
+    """A stand-in for the scene's leaf number `index`, to see which ones a user's
+    `params` picks."""
+
+    def __init__(self, index: int):
+        self.index = index
+
+
+def _selection(scene: Scene, params: Callable[[Scene], Any]) -> tuple[int, ...]:
+    """The positions, in `jax.tree.leaves(scene)`, of the leaves `params` selects
+    (in the order it selects them). The problem keeps these numbers, not the
+    callable: a lambda is a new object at every call, and as part of the compiled
+    step's key it would recompile every fit."""
+    leaves, treedef = jax.tree.flatten(scene)
+    marked = jax.tree.unflatten(treedef, [_Leaf(i) for i in range(len(leaves))])
+    try:
+        picked = jax.tree.leaves(params(marked), is_leaf=lambda x: isinstance(x, _Leaf))
+    except Exception as error:
+        raise ValueError(
+            "params: must select leaves of the scene by attribute access, as "
+            f"eqx.tree_at takes it (e.g. lambda s: s.forces[0].ks); got {error!r}"
+        ) from error
+    if not all(isinstance(x, _Leaf) for x in picked):
+        raise ValueError(
+            "params: must return leaves of the scene it is given (e.g. "
+            "lambda s: s.forces[0].ks), not values computed from them"
+        )
+    if not picked:
+        raise ValueError("params: selected no leaves of the scene")
+    return tuple(dict.fromkeys(x.index for x in picked))
+
+
+def _put(scene: Scene, selection: tuple[int, ...], values) -> Scene:
+    """scene with its leaves number `selection` replaced by `values`."""
+    leaves, treedef = jax.tree.flatten(scene)
+    for i, x in zip(selection, values, strict=True):
+        leaves[i] = x
+    return jax.tree.unflatten(treedef, leaves)
+
+
 class _Problem(eqx.Module):
     """The loss of a fit: the scene from u, rollouts from the start states, and the
-    comparison with the observed frames. Arrays arrive through `u` and `data`."""
+    comparison with the observed frames. Everything that is an array is a leaf
+    (the guess, the scales, the scene's own arrays), so a second fit of the same
+    structure reuses the compiled step; the static fields are the structure.
 
-    scene0: Scene
-    params: Callable = eqx.field(static=True)
-    transforms: Any
+    u: {"params": one array per selected leaf, "state0": (q, v) offsets of the
+    start state or None, "segments": (q, v) offsets of the segments' starts or
+    None}, offsets in units of the motion's size (pos_scale, vel_scale).
+    """
+
+    scene0: Scene  # resolved: Auto's choice made on concrete indices
+    selection: tuple[int, ...] = eqx.field(static=True)
+    transforms: tuple[_Transform, ...]
+    pos_scale: jax.Array
+    vel_scale: jax.Array
     dt: float = eqx.field(static=True)
     every: int = eqx.field(static=True)
     rows: tuple[int, ...] = eqx.field(static=True)
@@ -169,13 +234,30 @@ class _Problem(eqx.Module):
     sim_options: tuple = eqx.field(static=True)
 
     def scene(self, u_params) -> Scene:
-        values = jax.tree.map(
-            lambda tr, u: tr(u),
-            self.transforms,
-            u_params,
-            is_leaf=lambda x: isinstance(x, _Transform),
+        values = [tr(u) for tr, u in zip(self.transforms, u_params, strict=True)]
+        return _put(self.scene0, self.selection, values)
+
+    def free_states(self, u, data):
+        """The start states before projection, q and v (b, K, n, d) each."""
+
+        def free(s, du):
+            # A free state is its initial estimate plus du in units of the motion.
+            if du is None:
+                return s
+            return s[0] + self.pos_scale * du[0], s[1] + self.vel_scale * du[1]
+
+        q0, v0 = free(data["state0"], u["state0"])
+        if self.shooting == 1:
+            return q0[:, None], v0[:, None]
+        q, v = free(data["segments"], u["segments"])
+        return (
+            jnp.concatenate([q0[:, None], q], axis=1),
+            jnp.concatenate([v0[:, None], v], axis=1),
         )
-        return eqx.tree_at(self.params, self.scene0, values)
+
+    def objective(self, u, data) -> jax.Array:
+        """The loss at u, shape ()."""
+        return self.loss(u["params"], *self.free_states(u, data), data)
 
     def rollout(self, scene: Scene, state: State, n_frames: int):
         """q and v at n_frames + 1 frames, (n_frames + 1, n, d) each."""
@@ -246,6 +328,47 @@ def _map2(fn, q, v):
 # ---------------------------------------------------------------------------
 
 
+class FitResult(tuple):
+    """What `pj.fit` returns: a tuple (fitted scene, loss history), or (fitted
+    scene, loss history, start states) with return_states, that also says why the
+    fit stopped.
+
+    scene: the fitted `pj.Scene`.  history: the loss at each step taken, shape
+    (steps run,).  states: the fitted start states, or None.
+    reason: "gtol" (the gradient fell to gtol times its first norm), "rtol" (the
+    loss changed by at most rtol relative to itself over a step) or "steps" (the
+    step budget ran out first).  converged: reason is not "steps".
+    grad_norm: the gradient's norm (in the rescaled variables) at the last step.
+    """
+
+    scene: Scene
+    history: np.ndarray
+    states: Any
+    reason: str
+    grad_norm: float
+
+    def __new__(cls, scene, history, states, reason, grad_norm, with_states):
+        items = (scene, history, states) if with_states else (scene, history)
+        self = super().__new__(cls, items)
+        self.scene, self.history, self.states = scene, history, states
+        self.reason, self.grad_norm = reason, grad_norm
+        return self
+
+    @property
+    def converged(self) -> bool:
+        return self.reason != "steps"
+
+    @property
+    def steps(self) -> int:
+        return len(self.history)
+
+    def __repr__(self) -> str:
+        return (
+            f"FitResult(reason={self.reason!r}, steps={self.steps}, "
+            f"loss={self.history.min():.3e}, grad_norm={self.grad_norm:.3e})"
+        )
+
+
 def fit(
     scene: Scene,
     observed: Trajectory,
@@ -253,6 +376,8 @@ def fit(
     *,
     optimizer: optax.GradientTransformation | None = None,
     steps: int = 100,
+    rtol: float = 1e-10,
+    gtol: float = 1e-8,
     state0: State | None = None,
     fit_state0: bool | None = None,
     dt: float | None = None,
@@ -265,28 +390,31 @@ def fit(
     progress: bool | None = None,
     return_states: bool = False,
     **simulate_options,
-) -> tuple[Scene, np.ndarray] | tuple[Scene, np.ndarray, Any]:
+) -> FitResult:
     """Fit the leaves `params` selects so that rollouts of `scene` match `observed`.
 
     scene: the `pj.Scene` holding the initial guess.
     observed: a `pj.Trajectory` with t (T,), q (T, n, d), or a batch with t (b, T)
         (one time grid for all) and q (b, T, n, d). Only positions are compared; v
         is used only to start rollouts, where finite. The frames may be any subset
-        of a grid of steps of dt (every k-th frame, like a tracked video). NaN in q
-        marks a missing observation.
+        of a grid of steps of dt (every k-th frame, like a tracked video), to the
+        rounding of their dtype. NaN in q marks a missing observation.
     params: selects the leaves to fit, e.g. `lambda s: s.forces[0].ks` or
         `lambda s: (s.forces[0].g, s.forces[1].kd)` (as `eqx.tree_at` takes it).
     optimizer: an optax optimizer; default `optax.lbfgs()` (with its zoom line
         search), which needs no learning rate because every leaf is rescaled to
         order one (see log_space). Any optax transformation works, e.g.
-        `optax.adam(0.05)`.
-    steps: optimizer iterations.
+        `optax.adam(0.05)`; pass the same object again to reuse its compilation.
+    steps: the most optimizer iterations.
+    rtol: stop when a step changes the loss by at most rtol * |loss|.
+    gtol: stop when the gradient's norm falls to gtol times its norm at the first
+        step. Both are checked from the second step on; 0 turns either off.
     state0: the initial state, q and v (n, d), or (b, n, d) for a batch. Default:
         the first observed frame, with observed.v where finite and otherwise a
         finite-difference estimate from the first frames.
     fit_state0: also fit the initial state; default True exactly when state0 is
         not given (it is then only an estimate).
-    dt: the rollout step; default the smallest frame spacing / `substeps`.
+    dt: the rollout step; default the frame spacing / `substeps`.
     log_space: fit positive leaves as log(x) (x stays > 0 and relative changes are
         uniform); default: every leaf whose values are all > 0. Other leaves are
         fitted as x0 + |x0|_max u.
@@ -307,8 +435,11 @@ def fit(
         shape (b, K, n, d) each.
     simulate_options: passed on to `pj.simulate` (solver, adjoint, ...).
 
-    Returns (fitted scene, loss history of shape (steps,)) and, with return_states,
-    the start states. The fitted scene holds the parameters of the lowest loss seen.
+    Returns a `FitResult`: it unpacks as (fitted scene, loss history of shape
+    (steps run,)) and, with return_states, the start states; `.reason` says why it
+    stopped. The fitted scene holds the parameters of the lowest loss seen. The
+    step compiles once per structure (shapes, frames, options): a second fit of
+    the same problem from another guess reuses it.
     """
     if not isinstance(scene, Scene):
         raise TypeError(f"scene: expected a pj.Scene, got {type(scene).__name__}")
@@ -318,6 +449,9 @@ def fit(
         )
     if not isinstance(steps, (int, np.integer)) or steps < 1:
         raise ValueError(f"steps: must be an int >= 1, got {steps!r}")
+    for name, tol in (("rtol", rtol), ("gtol", gtol)):
+        if not (isinstance(tol, (int, float, np.floating)) and 0 <= tol < 1):
+            raise ValueError(f"{name}: must be a number in [0, 1), got {tol!r}")
     if not isinstance(shooting, (int, np.integer)) or shooting < 1:
         raise ValueError(f"shooting: must be an int >= 1, got {shooting!r}")
     if shooting_states not in ("free", "observed"):
@@ -347,9 +481,13 @@ def fit(
     if n != scene.n:
         raise ValueError(f"observed.q: {n} particles, but the scene has {scene.n}")
     scene.check(d)
-    dt, k, every = _frames(t_obs, dt, substeps)
-    rows = tuple(int(x) for x in k // every)
     dtype = jnp.asarray(observed.q).dtype
+    eps = max(_eps(t_obs.dtype), _eps(dtype))
+    dt, k, every = _frames(t_obs, dt, substeps, eps)
+    rows = tuple(int(x) for x in k // every)
+    # Auto chooses its solver (and CG its sparsity pattern) here, from concrete
+    # indices: inside the compiled step the scene's index arrays are traced.
+    resolved = scene.resolved(d)
 
     # Start states: given, or estimated from the first frames.
     v_est = np.where(
@@ -372,15 +510,11 @@ def fit(
         start = (sq, sv)
         fit_state0 = False if fit_state0 is None else fit_state0
 
-    selected = params(scene)
-    leaves, treedef = jax.tree.flatten(selected)
-    if not leaves:
-        raise ValueError("params: selected no leaves of the scene")
-    transforms = jax.tree.unflatten(treedef, [_transform(x, log_space) for x in leaves])
+    selection = _selection(resolved, params)
+    leaves = jax.tree.leaves(resolved)
+    transforms = tuple(_transform(leaves[i], log_space) for i in selection)
     u = {
-        "params": jax.tree.unflatten(
-            treedef, [jnp.zeros_like(jnp.asarray(x)) for x in leaves]
-        ),
+        "params": tuple(jnp.zeros_like(tr.x0) for tr in transforms),
         "state0": None,
         "segments": None,
     }
@@ -400,7 +534,7 @@ def fit(
                 f"shooting: {shooting} segments for {T - 1} frame intervals; use at "
                 f"most {T - 1}"
             )
-        if not _time_invariant(scene, start):
+        if not _time_invariant(resolved, start):
             raise ValueError(
                 "shooting: the scene has time-dependent forces; multiple shooting "
                 "restarts each segment's clock, so it needs forces independent of t"
@@ -428,12 +562,13 @@ def fit(
             continuity = 0.0  # the segments' starts are data, not unknowns
     if fit_state0:
         u["state0"] = jax.tree.map(jnp.zeros_like, start)
-    vel_scale = pos_scale / (L * every * dt)
 
     problem = _Problem(
-        scene,
-        params,
+        resolved,
+        selection,
         transforms,
+        jnp.asarray(pos_scale, dtype),
+        jnp.asarray(pos_scale / (L * every * dt), dtype),
         dt,
         every,
         rows,
@@ -444,79 +579,131 @@ def fit(
         tuple(sorted(simulate_options.items())),
     )
 
-    def free(s, du):
-        # A free state is its initial estimate plus du in units of the motion.
-        if du is None:
-            return s
-        return s[0] + pos_scale * du[0], s[1] + vel_scale * du[1]
-
-    def states_of(u, data):
-        """The start states, q and v (b, K, n, d) each."""
-        q0, v0 = free(data["state0"], u["state0"])
-        if shooting == 1:
-            return q0[:, None], v0[:, None]
-        q, v = free(data["segments"], u["segments"])
-        return (
-            jnp.concatenate([q0[:, None], q], axis=1),
-            jnp.concatenate([v0[:, None], v], axis=1),
-        )
-
-    def objective(u, data):
-        return problem.loss(u["params"], *states_of(u, data), data)
-
-    optimizer = optax.lbfgs() if optimizer is None else optimizer
-    optimizer = optax.with_extra_args_support(optimizer)
+    optimizer = _with_extra_args(
+        _default_optimizer() if optimizer is None else optimizer
+    )
     with _optax_promotion():
         opt_state = optimizer.init(u)
-    # L-BFGS's line search already evaluated the loss and gradient at the point it
-    # accepted; reuse them instead of recomputing.
-    reuse = (
-        optax.tree.get(opt_state, "value") is not None
-        and optax.tree.get(opt_state, "grad") is not None
-    )
-
-    @eqx.filter_jit
-    def step(u, opt_state, data):
-        value_fn = lambda u: objective(u, data)
-        if reuse:
-            value, grad = optax.value_and_grad_from_state(value_fn)(u, state=opt_state)
-        else:
-            value, grad = jax.value_and_grad(value_fn)(u)
-        with _optax_promotion():
-            updates, opt_state = optimizer.update(
-                grad, opt_state, u, value=value, grad=grad, value_fn=value_fn
-            )
-        return optax.apply_updates(u, updates), _strong(opt_state), value
-
-    # Give the initial optimizer state the types a step returns, or the second
-    # step would compile the whole rollout and its gradient again.
-    shapes = jax.eval_shape(step, u, opt_state, data)[1]
-    opt_state = jax.tree.map(lambda x, s: jnp.asarray(x, s.dtype), opt_state, shapes)
+    opt_state = _typed(optimizer, u, opt_state, dtype)
 
     show = steps >= 50 if progress is None else bool(progress)
     bar = _progress(steps, show)
-    history = np.empty(steps)
+    history: list[float] = []
     best_u, best = u, np.inf
-    for it in range(steps):
-        new_u, opt_state, value = step(u, opt_state, data)
-        value = float(value)
-        history[it] = value
+    reason, g0, gnorm = "steps", None, np.nan
+    for _ in range(steps):
+        new_u, opt_state, value, gnorm = _step(problem, optimizer, u, opt_state, data)
+        value, gnorm = float(value), float(gnorm)
         # `value` is the loss at u (before this update): keep the best point seen,
         # so a diverging step never spoils the answer.
         if value < best:
             best_u, best = u, value
-        u = new_u
         bar.update(value)
+        reason = _stopped(history, value, gnorm, g0, rtol, gtol)
+        history.append(value)
+        g0 = gnorm if g0 is None else g0
+        if reason != "steps":
+            break
+        u = new_u
     bar.close()
-    # The last update is still unevaluated: one more step's loss (the same
-    # compiled function, so nothing new to compile) says whether it helped.
-    if float(step(u, opt_state, data)[2]) < best:
-        best_u = u
-    fitted = problem.scene(best_u["params"])
-    if not return_states:
-        return fitted, history
-    q0, v0 = problem.starts(fitted, *states_of(best_u, data))
-    return fitted, history, State(q0[0], v0[0]) if single else (q0, v0)
+    # The last update is unevaluated: L-BFGS's line search already knows its loss;
+    # otherwise one more step (the same compiled function) says whether it helped.
+    last = optax.tree.get(opt_state, "value")
+    if last is None:
+        last = _step(problem, optimizer, new_u, opt_state, data)[2]
+    if float(last) < best:
+        best_u = new_u
+    values = [tr(x) for tr, x in zip(transforms, best_u["params"], strict=True)]
+    fitted = _put(scene, _selection(scene, params), values)
+    states = None
+    if return_states:
+        q0, v0 = problem.starts(
+            problem.scene(best_u["params"]), *problem.free_states(best_u, data)
+        )
+        states = State(q0[0], v0[0]) if single else (q0, v0)
+    return FitResult(fitted, np.asarray(history), states, reason, gnorm, return_states)
+
+
+def _stopped(history, value, gnorm, g0, rtol, gtol) -> str:
+    """Why the fit stops at this step: "gtol", "rtol", or "steps" (it goes on)."""
+    if not history or not (np.isfinite(value) and np.isfinite(gnorm)):
+        return "steps"
+    if gnorm <= gtol * g0:
+        return "gtol"
+    prev = history[-1]
+    if abs(prev - value) <= rtol * max(abs(prev), abs(value)):
+        return "rtol"
+    return "steps"
+
+
+@eqx.filter_jit
+def _step(problem: _Problem, optimizer, u, opt_state, data):
+    """One optimizer iteration: (new u, new optimizer state, loss at u, |grad| at u).
+
+    At module level with the problem as an argument, so its arrays are traced and
+    the compiled step is reused by every fit of the same structure."""
+    value_fn = lambda u: problem.objective(u, data)
+    if optax.tree.get(opt_state, "value") is not None:
+        # L-BFGS's line search already evaluated the loss and gradient at the
+        # point it accepted; reuse them instead of recomputing.
+        value, grad = optax.value_and_grad_from_state(value_fn)(u, state=opt_state)
+    else:
+        value, grad = jax.value_and_grad(value_fn)(u)
+    with _optax_promotion():
+        updates, opt_state = optimizer.update(
+            grad, opt_state, u, value=value, grad=grad, value_fn=value_fn
+        )
+        gnorm = optax.tree.norm(grad)
+    return optax.apply_updates(u, updates), _strong(opt_state), value, gnorm
+
+
+def _typed(optimizer, u, opt_state, dtype):
+    """The initial optimizer state with the types a step returns, or the second
+    step would compile the whole rollout and its gradient again. The types come
+    from one update on a stand-in loss of the same dtype: tracing the real step
+    for them would cost as much as compiling it."""
+
+    def once(u, opt_state):
+        value_fn = lambda u: sum(jnp.sum(x * x) for x in jax.tree.leaves(u)).astype(
+            dtype
+        )
+        value, grad = jax.value_and_grad(value_fn)(u)
+        with _optax_promotion():
+            _, opt_state = optimizer.update(
+                grad, opt_state, u, value=value, grad=grad, value_fn=value_fn
+            )
+        return _strong(opt_state)
+
+    shapes = jax.eval_shape(once, u, opt_state)
+    return jax.tree.map(lambda x, s: jnp.asarray(x, s.dtype), opt_state, shapes)
+
+
+_OPTIMIZERS: dict[int, tuple[Any, Any]] = {}
+_DEFAULT: list = []
+
+
+def _default_optimizer():
+    # One object for every call, so the compiled step (keyed on it) is reused.
+    if not _DEFAULT:
+        _DEFAULT.append(optax.lbfgs())
+    return _DEFAULT[0]
+
+
+def _with_extra_args(optimizer):
+    """optax.with_extra_args_support(optimizer), the same wrapper for the same
+    optimizer (a new wrapper would be a new key of the compiled step)."""
+    key = id(optimizer)
+    hit = _OPTIMIZERS.get(key)
+    if hit is None or hit[0] is not optimizer:
+        if len(_OPTIMIZERS) > 32:
+            _OPTIMIZERS.clear()
+        hit = _OPTIMIZERS[key] = (optimizer, optax.with_extra_args_support(optimizer))
+    return hit[1]
+
+
+def _eps(dtype) -> float:
+    dtype = np.dtype(dtype)
+    return float(np.finfo(dtype).eps) if np.issubdtype(dtype, np.floating) else 0.0
 
 
 def _strong(tree):

@@ -2,13 +2,15 @@
 noise where said), fits start from a wrong guess, and the answer is compared with
 the truth. Small sizes; notebooks/fitting.ipynb runs the full ones."""
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 import pytest
 
 import particlejax as pj
-from particlejax.fit import fit
+from particlejax.fit import _frames, fit
 
 
 def positions_only(traj, every=1):
@@ -133,3 +135,104 @@ def test_bad_arguments_fail_early():
         fit(scene, traj, ks, save_every=2)
     with pytest.raises(ValueError, match="log_space"):
         fit(scene, traj, lambda s: s.forces[0].kd, log_space=True)
+
+
+class compiles:
+    """The XLA compilations (by function name) that happen inside the block."""
+
+    EVENT = "/jax/core/compile/backend_compile_duration"
+
+    def __enter__(self):
+        self.names = []
+        jax.monitoring.register_event_duration_secs_listener(self._record)
+        return self
+
+    def _record(self, event, duration, **kwargs):
+        if event == self.EVENT:
+            self.names.append(kwargs.get("fun_name"))
+
+    def __exit__(self, *exc):
+        jax.monitoring.unregister_event_duration_listener(self._record)
+
+
+def test_stops_on_convergence_and_compiles_once_per_structure():
+    # The README's case: the defaults must stop it by convergence, long before
+    # steps = 100, and say so.
+    truth, state0 = pj.scenes.spring(ks=100.0)
+    observed = positions_only(pj.simulate(truth, state0, 1.0, 1e-3), every=20)
+    guess, _ = pj.scenes.spring(ks=60.0)
+    result = fit(guess, observed, lambda s: s.forces[0].ks, state0=state0)
+    fitted, history = result  # the documented return still unpacks
+    assert result.reason in ("gtol", "rtol") and result.converged, result
+    assert history.shape == (result.steps,) and result.steps < 20, result
+    assert abs(float(fitted.forces[0].ks[0]) - 100.0) <= 1e-6 * 100.0
+    assert result.scene is fitted and result.history is history
+    # A second fit of the same structure: a new guess value and a new lambda (a
+    # new object, as in any user's loop) compile nothing, the rollout, its
+    # gradient and the line search included.
+    other, _ = pj.scenes.spring(ks=75.0)
+    with compiles() as seen:
+        again = fit(other, observed, lambda s: s.forces[0].ks, state0=state0, steps=2)
+    assert seen.names == [], seen.names
+    # Out of steps before converging: the history has the steps run, and says so.
+    assert again.reason == "steps" and not again.converged
+    assert again.history.shape == (2,)
+    assert float(again.scene.forces[0].ks[0]) != 75.0  # it did move
+
+
+def test_auto_chooses_its_solver_before_the_trace(monkeypatch):
+    # Inside the compiled step the scene's index arrays are traced, where Auto
+    # cannot see a chain and falls back to its size rule (Dense). It must have
+    # chosen from the concrete indices before: the tridiagonal solve of a chain.
+    def not_chosen(self, jac, w, b):
+        raise AssertionError(f"{type(self).__name__} solve: not Auto's choice")
+
+    for solver in (pj.Auto, pj.Dense, pj.CG):
+        monkeypatch.setattr(solver, "solve", not_chosen)
+    truth, state0 = pj.scenes.pendulum()
+    observed = positions_only(pj.simulate(truth, state0, 0.1, 1e-2))
+    guess = eqx.tree_at(lambda s: s.forces[0].g, truth, jnp.array([0.0, -8.0]))
+    fitted, history = fit(
+        guess,
+        observed,
+        lambda s: s.forces[0].g,
+        state0=state0,
+        dt=1e-2,
+        steps=2,
+        project_states=False,  # g does not move the manifold
+        optimizer=optax.sgd(1e-3),  # compiles one rollout, not L-BFGS's three
+    )
+    assert np.all(np.isfinite(history))
+    # The user's scene comes back as given, fitted leaves aside: still Auto.
+    assert isinstance(fitted.multipliers, pj.Auto)
+
+
+def test_float32_frame_times_match_their_steps():
+    # Float32 frame times are never exact multiples of dt: 0.02 k in float32 is
+    # off by up to an ulp of the latest time, 3e-5 steps of 2e-3 at t = 1.
+    t = (jnp.arange(51, dtype=jnp.float32) * jnp.float32(0.02)).astype(jnp.float32)
+    eps = float(jnp.finfo(jnp.float32).eps)
+    dt, k, every = _frames(np.asarray(t), None, 10, eps)
+    assert abs(dt - 2e-3) <= 1e-9 and every == 10
+    np.testing.assert_array_equal(k, 10 * np.arange(51))
+    dt, k, every = _frames(np.asarray(t), 1e-3, 10, eps)
+    assert every == 20
+    # Frames really off the grid are still refused, with the step they miss by.
+    with pytest.raises(ValueError, match="dt: .* steps off the grid"):
+        _frames(np.asarray(t), 3e-3, 10, eps)
+    bumped = np.asarray(t).copy()
+    bumped[7] += 1e-4  # 0.05 of a step of 2e-3: not rounding
+    with pytest.raises(ValueError, match="dt"):
+        _frames(bumped, 2e-3, 10, eps)
+
+
+def test_tolerances_are_checked():
+    scene, state0 = pj.scenes.spring()
+    traj = pj.simulate(scene, state0, 0.1, 0.01)
+    ks = lambda s: s.forces[0].ks
+    with pytest.raises(ValueError, match="rtol"):
+        fit(scene, traj, ks, rtol=-1.0)
+    with pytest.raises(ValueError, match="gtol"):
+        fit(scene, traj, ks, gtol=2.0)
+    with pytest.raises(ValueError, match="params"):
+        fit(scene, traj, lambda s: s.forces[0].ks * 2)
