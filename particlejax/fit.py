@@ -14,6 +14,13 @@ started from its own state, and a continuity penalty ties the end of one segment
 the start of the next (multiple shooting): on chaotic scenes the gradient of one long
 rollout grows like exp(lyapunov * T) and descent stalls, while K short ones stay
 well conditioned.
+
+One optimizer step is one compiled function, `_step(problem, optimizer, u, state,
+data)`, at module level: the guess, the data and the scene's arrays are its traced
+arguments and only the structure (shapes, frames, options, the optimizer object)
+is its key, so a second fit of the same structure compiles nothing. The loop
+around it runs in Python, one call a step, so that it can stop when converged
+(rtol on the loss, gtol on the gradient) and show progress.
 """
 
 from __future__ import annotations
@@ -762,7 +769,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--kd", type=float, default=0.5, help="true damping")
     parser.add_argument("--guess", type=float, default=0.8, help="guess / true")
     parser.add_argument("--noise", type=float, default=0.0, help="position noise")
-    parser.add_argument("--steps", type=int, default=30, help="optimizer steps")
+    parser.add_argument("--steps", type=int, default=30, help="most optimizer steps")
     parser.add_argument(
         "--seconds",
         type=float,
@@ -784,7 +791,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     observed = Trajectory(observed.t, noisy, jnp.full_like(noisy, jnp.nan))
     guess, _ = spring(ks=args.ks * args.guess, kd=args.kd * args.guess)
     start = time.perf_counter()
-    fitted, history = fit(
+    result = fit(
         guess,
         observed,
         lambda s: (s.forces[0].ks, s.forces[0].kd),
@@ -795,6 +802,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         progress=False,
     )
     seconds = time.perf_counter() - start
+    fitted, history = result
     ks, kd = float(fitted.forces[0].ks[0]), float(fitted.forces[0].kd[0])
     print(f"observed: {len(observed)} frames over {args.seconds:g} s")
     print(f"{'':8}{'true':>12}{'guess':>12}{'fitted':>14}{'rel. error':>12}")
@@ -804,8 +812,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             f"{abs(got - true) / true:12.2e}"
         )
     print(
-        f"loss {history[0]:.3e} -> {history.min():.3e} in {args.steps} steps "
-        f"({seconds:.1f} s)"
+        f"loss {history[0]:.3e} -> {history.min():.3e} in {len(history)} of "
+        f"{args.steps} steps, stopped by {result.reason} ({seconds:.1f} s)"
     )
     return 0
 
