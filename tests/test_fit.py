@@ -28,7 +28,7 @@ def test_recovers_one_spring_constant_noise_free():
     )
     ks = float(fitted.forces[0].ks[0])
     assert abs(ks - 100.0) / 100.0 <= 1e-4, ks
-    assert history.shape == (15,)
+    assert history.ndim == 1 and 2 <= len(history) <= 15  # the steps it ran
     assert history.min() < 1e-6 * history[0]
     # The rest of the scene is untouched.
     assert fitted.forces[0].rest == guess.forces[0].rest
