@@ -38,7 +38,7 @@ def as_float(name: str, x, *, ndim: int | tuple[int, ...] | None = None, finite=
     if dtype == np.bool_ or dtype.kind not in "biuf":
         raise TypeError(f"{name}: expected real numbers, got dtype {dtype}")
     float_dtype = dtype if dtype.kind == "f" else jnp.result_type(float)
-    arr = jnp.asarray(x, dtype=float_dtype)
+    arr = _concrete_array(x, float_dtype)
     _check_ndim(name, arr, ndim)
     a = values(arr)
     if finite and a is not None and not np.all(np.isfinite(a)):
@@ -65,9 +65,20 @@ def as_index(name: str, x, *, ndim: int | tuple[int, ...] = 1):
             raise ValueError(
                 f"{name}: particle index {raw.max()} is out of range (int32)"
             )
-    arr = jnp.asarray(x, dtype=jnp.int32)
+    arr = _concrete_array(x, jnp.int32)
     _check_ndim(name, arr, ndim)
     return arr
+
+
+def _concrete_array(x, dtype):
+    """jnp.asarray(x, dtype), concrete whenever x is (a list or NumPy array given to
+    a constructor inside jax.jit stays a value, not a traced constant): indices
+    and parameters that are known stay known, for the checks and for the
+    multiplier system's structure."""
+    if isinstance(x, jax.core.Tracer):
+        return jnp.asarray(x, dtype=dtype)
+    with jax.ensure_compile_time_eval():
+        return jnp.asarray(x, dtype=dtype)
 
 
 def check_range(name: str, index, n: int) -> None:

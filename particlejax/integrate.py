@@ -11,6 +11,7 @@ the same call.
 from __future__ import annotations
 
 import math
+import warnings
 from collections.abc import Callable
 from typing import ClassVar
 
@@ -203,7 +204,28 @@ def _check_on_manifold(scene: Scene, state: State, tol):
                 f"{float(tol_cdot):.3g})"
             )
         return state
+    _warn_if_geometry_is_traced(scene, state)
     return eqx.error_if(state, bad, f"particlejax.simulate: {hint}")
+
+
+def _warn_if_geometry_is_traced(scene: Scene, state: State) -> None:
+    """Under jax.grad with respect to a constraint's parameters (a rod length, a
+    pin point) the start state, if it is fixed, stays where it was: at a nudged
+    parameter it lies off the manifold, so the derivative is that of another
+    problem (a start the feedback pulls back). Say so, with the route that works."""
+    traced = lambda tree: any(
+        isinstance(x, jax.core.Tracer) for x in jax.tree.leaves(tree)
+    )
+    if traced(scene.constraints) and not traced(state):
+        warnings.warn(
+            "particlejax.simulate: the constraints' parameters are traced (e.g. "
+            "under jax.grad with respect to a rod length) but state0 is fixed, so "
+            "the derivative moves the start off the constraint manifold; build the "
+            "scene and its state together from the parameter (as "
+            "pj.scenes.chain(n, length=L) does) or pj.project the state inside the "
+            "differentiated function",
+            stacklevel=4,
+        )
 
 
 def _check_separable(scene: Scene, state: State) -> None:

@@ -92,7 +92,7 @@ def chain(
     direction = jnp.array([np.sin(angle), -np.cos(angle)])
     q = length * jnp.arange(n + 1, dtype=float)[:, None] * direction
     masses = jnp.concatenate([jnp.array([jnp.inf]), jnp.full(n, float(mass))])
-    rods = Rod(jnp.arange(n), jnp.arange(1, n + 1), length)
+    rods = Rod(np.arange(n), np.arange(1, n + 1), length)
     scene = Scene(
         masses,
         [Gravity([0.0, -g])],

@@ -6,6 +6,8 @@ The reference is the finite difference of the forward rollout: it shares no code
 with reverse mode (no adjoint, no implicit differentiation of the solves).
 """
 
+import warnings
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -140,19 +142,36 @@ def test_gradients_match_central_differences_and_float32(solver):
         assert err <= 1e-3, f"{key}: float32 relative error {err:.2e}"
 
 
+def central(f, x, h=1e-6):
+    return (float(f(x + h)) - float(f(x - h))) / (2 * h)
+
+
 def test_gradient_with_respect_to_rod_length_from_a_fixed_state():
-    # The usual way to ask "how does the motion change with the rod length": a
-    # concrete initial state (on the manifold at this length), a traced length.
+    """A traced length with a fixed start: the derivative of that problem (a start
+    a hair off the manifold, which the feedback pulls back), equal to its central
+    differences, and a warning that names the route that differentiates the
+    problem a user usually means (scene and state built together)."""
     scene, state0 = pj.scenes.pendulum()
 
     def f(length):
         sc = eqx.tree_at(lambda s: s.constraints[0].length, scene, length)
         return pj.simulate(sc, state0, 0.05, 0.01).q[-1, 1, 0]
 
-    g = np.asarray(jax.jit(jax.grad(f))(jnp.array([1.0])))
-    # (Finite differences would move the state off the manifold; the correctness
-    # of length gradients is checked above with states built from the length.)
-    assert np.all(np.isfinite(g)) and np.all(g != 0), g
+    with pytest.warns(UserWarning, match="build the scene and its state together"):
+        g = float(jax.jit(jax.grad(f))(jnp.array([1.0]))[0])
+    fd = central(lambda L: f(jnp.array([L])), 1.0)
+    assert abs(g - fd) <= 1e-6 * abs(fd), (g, fd)
+
+    # Built together, the start moves with the length: no warning, and the
+    # derivative of the pendulum of that length (its own central differences).
+    together = lambda L: (lambda sc, s0: pj.simulate(sc, s0, 0.05, 0.01))(
+        *pj.scenes.pendulum(length=L)
+    ).q[-1, 1, 0]
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        g = float(jax.jit(jax.grad(together))(jnp.array(1.0)))
+    fd = central(together, 1.0)
+    assert abs(g - fd) <= 1e-6 * abs(fd), (g, fd)
 
 
 class Circle(eqx.Module):
@@ -176,8 +195,10 @@ def test_gradient_with_respect_to_a_wire_parameter_from_a_fixed_state():
         sc = eqx.tree_at(lambda s: s.constraints[0].phi.radius, scene, radius)
         return pj.simulate(sc, state0, 0.05, 0.01).q[-1, 0, 1]
 
-    g = np.asarray(jax.jit(jax.grad(f))(jnp.array(1.0)))
-    assert np.isfinite(g) and g != 0, g
+    with pytest.warns(UserWarning, match="constraints' parameters are traced"):
+        g = float(jax.jit(jax.grad(f))(jnp.array(1.0)))
+    fd = central(f, 1.0)
+    assert abs(g - fd) <= 1e-6 * abs(fd), (g, fd)
 
 
 # ---------------------------------------------------------------------------
