@@ -656,16 +656,6 @@ def run(args, clock: _Clock | None = None) -> int:
     _check_movie_tools(out)
     t1 = _whole_steps(args, t1, dt)
     cache = cache_dir(args)
-    if cache is not None and "equinox" not in sys.modules:
-        # JAX never stores a program with a host callback in its persistent cache,
-        # and diffrax checks the sign of (t1 - t0) * dt0 with eqx.error_if, a
-        # callback once t0, t1 and dt are traced, as pj.simulate passes them: so
-        # the rollout would compile afresh every run. "nan" turns equinox's checks
-        # into NaN, no callback; the CLI has checked those signs already, and a
-        # rollout's own failures reach it as pj.simulate's status codes, not
-        # through error_if. (Read once, when equinox is first imported.)
-        os.environ.setdefault("EQX_ON_ERROR", "nan")
-
     import jax
 
     jax.config.update("jax_enable_x64", not args.float32)

@@ -88,6 +88,28 @@ class RK4(diffrax.AbstractSolver):
         return terms.vf(t0, y0, args)
 
 
+class _Grid(diffrax.AbstractStepSizeController):
+    """Fixed steps to the times ts, shape (N + 1,), as `diffrax.StepTo` takes
+    them, without StepTo's runtime checks of ts (`_plan` checked them in NumPy): a
+    compiled rollout then holds no host callback, which JAX's persistent
+    compilation cache refuses to store."""
+
+    ts: jax.Array
+
+    def wrap(self, direction):
+        return self  # t1 > t0: direction is +1
+
+    def init(self, terms, t0, t1, y0, dt0, args, func, error_order):
+        return self.ts[1], 2
+
+    def adapt_step_size(
+        self, t0, t1, y0, y1_candidate, args, y_error, error_order, controller_state
+    ):
+        next_t1 = self.ts[jnp.minimum(controller_state, self.ts.shape[0] - 1)]
+        ok = diffrax.RESULTS.successful
+        return True, t1, next_t1, False, controller_state + 1, ok
+
+
 class SimulationError(RuntimeError):
     """A rollout failed: the message names the time, the step and the reason."""
 
@@ -263,7 +285,7 @@ def _with_tolerances(solver, controller, dtype):
     """Implicit solvers take their Newton tolerances from an adaptive controller; at
     fixed steps give them tolerances of the dtype instead."""
     if not isinstance(solver, diffrax.AbstractImplicitSolver) or not isinstance(
-        controller, (diffrax.ConstantStepSize, diffrax.StepTo)
+        controller, (diffrax.ConstantStepSize, diffrax.StepTo, _Grid)
     ):
         return solver
     finder = solver.root_finder
@@ -304,7 +326,7 @@ def _rollout(
     else:
         term = diffrax.ODETerm(vector_field(scene, state0.d))
         y0 = state0
-    if isinstance(controller, diffrax.StepTo):
+    if isinstance(controller, _Grid):
         # Save every k-th step itself: exact values, no interpolation.
         rows = diffrax.SubSaveAt(t0=True, steps=save_every, t1=True)
     else:
@@ -467,7 +489,7 @@ def _plan(
         else:
             ts = time_grid(t0, t1, dt)
         steps = len(ts) - 1
-        controller = diffrax.StepTo(time(ts))
+        controller = _Grid(time(ts))
         max_steps = steps if max_steps is None else max_steps
         n_save = 1 + math.ceil(min(steps, max_steps) / save_every)
         times = (time(t0), time(t1), None)

@@ -22,8 +22,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 @pytest.fixture(autouse=True)
 def _no_compilation_cache(monkeypatch):
-    # In-process runs must not point this worker's JAX at the user's cache (nor set
-    # EQX_ON_ERROR for the processes it starts later).
+    # In-process runs must not point this worker's JAX at the user's cache.
     monkeypatch.setenv("PARTICLEJAX_CACHE_DIR", "off")
 
 
@@ -466,8 +465,9 @@ def test_where_the_cache_lives(monkeypatch, tmp_path):
 
 
 def test_the_rollout_is_kept_in_the_cache(tmp_path):
-    # JAX keeps no program with a host callback: before EQX_ON_ERROR=nan in the CLI,
-    # diffrax's error_if on dt0 kept the rollout out of the cache.
+    # JAX keeps no program with a host callback: diffrax's error_if on dt0 (and
+    # StepTo's checks of its times) kept the rollout out of the cache; the fixed
+    # steps now run on a grid checked in NumPy, with no callback.
     out = script(
         f"""
         from particlejax import cli
