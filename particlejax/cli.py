@@ -74,10 +74,14 @@ CACHE_ENV = "PARTICLEJAX_CACHE_DIR"
 _OFF = ("", "0", "off", "no", "none", "false")
 
 
-def multiplier_solvers() -> dict[str, str]:
-    """The --multipliers choices: name -> the pj.MultiplierSolver class that makes
-    it. The one place the command line names the family's members."""
-    return {"auto": "Auto", "dense": "Dense", "cg": "CG", "tridiagonal": "Tridiagonal"}
+def multiplier_solvers() -> dict:
+    """The --multipliers choices: name -> the pj.MultiplierSolver class, from the
+    family's registry (`pj.multipliers.solvers()`), so a solver that subclasses
+    the base with a `name` is a choice too. Imports JAX: called once the other
+    arguments are good."""
+    from particlejax.multipliers import solvers
+
+    return solvers()
 
 
 class UsageError(Exception):
@@ -328,10 +332,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     run.add_argument(
         "--multipliers",
-        choices=list(multiplier_solvers()),
-        help="how the multiplier system is solved: "
-        f"{', '.join(multiplier_solvers())} (default: the scene's own, pj.Auto(), "
-        "which picks from the scene's structure)",
+        metavar="NAME",
+        help="how the multiplier system is solved: a registered multiplier solver "
+        "(pj.multipliers.solvers(): auto, cg, dense, tridiagonal and any solver "
+        "that subclasses pj.MultiplierSolver with a name; default: the scene's "
+        "own, pj.Auto(), which picks from the scene's structure)",
     )
     run.add_argument(
         "--rtol", type=_positive, help=f"adaptive solvers only (default {RTOL:g})"
@@ -606,7 +611,14 @@ def _make_scene(name: str, params: dict, multipliers: str | None):
     try:
         scene, state0 = getattr(pj.scenes, name)(**params)
         if multipliers is not None:
-            solver = getattr(pj, multiplier_solvers()[multipliers])()
+            family = multiplier_solvers()
+            if multipliers not in family:
+                raise UsageError(
+                    f"particlejax run: error: --multipliers: unknown solver "
+                    f"{multipliers!r}; choose from {', '.join(sorted(family))}"
+                    f"{_close(multipliers, family)}"
+                )
+            solver = family[multipliers]()
             scene = pj.Scene(
                 scene.mass,
                 scene.forces,

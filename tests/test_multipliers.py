@@ -4,6 +4,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from extra_solver import solver_matrix
 
 import particlejax as pj
 
@@ -60,7 +61,7 @@ def test_constraint_force_keeps_acceleration_on_the_manifold():
     np.testing.assert_allclose(jac.mv(a) + jac.jdotv, 0.0, atol=1e-9)
 
 
-@pytest.mark.parametrize("solver", [pj.Dense(), pj.CG()], ids=["Dense", "CG"])
+@pytest.mark.parametrize("solver", solver_matrix())
 def test_redundant_rigid_triangle_gives_the_exact_free_fall(solver):
     # A rigid triangle with every rod doubled: J W J^T is singular. Under gravity
     # alone the constraint forces are zero and every particle falls at g.
@@ -79,7 +80,7 @@ def test_redundant_rigid_triangle_gives_the_exact_free_fall(solver):
     np.testing.assert_allclose(a, jnp.tile(jnp.array([0.0, -9.81]), (3, 1)), atol=1e-9)
 
 
-@pytest.mark.parametrize("solver", [pj.Dense(), pj.CG()], ids=["Dense", "CG"])
+@pytest.mark.parametrize("solver", solver_matrix())
 def test_redundant_spinning_triangle_keeps_its_centripetal_forces(solver):
     q = jnp.array([[1.0, 0.0], [-0.5, np.sqrt(3) / 2], [-0.5, -np.sqrt(3) / 2]])
     omega = 2.0
@@ -108,7 +109,7 @@ def test_rod_between_immovable_particles_is_harmless():
     np.testing.assert_allclose(a, 0.0, atol=1e-12)  # bob hangs straight down, at rest
 
 
-@pytest.mark.parametrize("solver", [pj.Dense(), pj.CG()], ids=["Dense", "CG"])
+@pytest.mark.parametrize("solver", solver_matrix())
 def test_taut_row_under_transverse_load_gives_least_squares_accelerations(solver):
     # Three rods in a straight row between two pins, gravity across it: J W J^T is
     # singular and b is not in its range (the tension would be infinite). The

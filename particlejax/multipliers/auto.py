@@ -26,23 +26,17 @@ class Auto(MultiplierSolver):
     def prepare(self, structure):
         if structure is None:
             return self  # solve() falls back, and says so
-        if "auto" not in structure.choices:
-            structure.choices["auto"] = self._choose(structure)
-        return structure.choices["auto"]
-
-    @staticmethod
-    def _choose(structure) -> MultiplierSolver:
-        ranked = sorted(
-            (cls.auto_priority, name, cls)
-            for name, cls in solvers().items()
-            if cls.auto_priority is not None
+        candidates = tuple(
+            sorted(
+                (cls.auto_priority, name, cls)
+                for name, cls in solvers().items()
+                if cls.auto_priority is not None
+            )
         )
-        for _, _, cls in ranked:
-            candidate = cls()
-            if candidate.suits(structure):
-                candidate.validate(structure)
-                return candidate.prepare(structure)
-        return CG().prepare(structure)
+        # The choice is kept with the structure, for this set of candidates.
+        if candidates not in structure.choices:
+            structure.choices[candidates] = _choose(candidates, structure)
+        return structure.choices[candidates]
 
     def solve(self, jac, w, b):
         # Reached only when the scene's indices were traced before it was ever
@@ -58,3 +52,12 @@ class Auto(MultiplierSolver):
         )
         solver = Dense() if jac.m <= Dense.AUTO_MAX_ROWS else CG()
         return solver.solve(jac, w, b)
+
+
+def _choose(candidates, structure) -> MultiplierSolver:
+    for _, _, cls in candidates:
+        candidate = cls()
+        if candidate.suits(structure):
+            candidate.validate(structure)
+            return candidate.prepare(structure)
+    return CG().prepare(structure)

@@ -85,7 +85,7 @@ class Structure:
             movable,
             key,
         )
-        self.choices: dict = {}  # Auto's choice, by Auto's settings
+        self.choices: dict = {}  # Auto's choice, by its candidates
 
     @property
     def m(self) -> int:
