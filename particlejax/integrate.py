@@ -30,6 +30,7 @@ from .state import (
     MAX_STEPS,
     NONFINITE,
     OK,
+    REASONS,
     SOLVER_FAILED,
     State,
     Status,
@@ -351,39 +352,32 @@ def _rollout(
     )
     (ts, ts_end), (ys, _) = sol.ts, sol.ys
     q, v = ys if isinstance(ys, tuple) else (ys.q, ys.v)
-    result = sol.result
-    code = jnp.where(
-        result == diffrax.RESULTS.successful,
-        OK,
-        jnp.where(
-            result == diffrax.RESULTS.event_occurred,
-            NONFINITE,
-            jnp.where(
-                result == diffrax.RESULTS.max_steps_reached, MAX_STEPS, SOLVER_FAILED
-            ),
-        ),
-    )
+    code = _code(sol.result)
     status = Status(code=code, t=ts_end[0], steps=sol.stats["num_steps"])
     return Trajectory(ts[:n_save], q[:n_save], v[:n_save], status)
 
 
-def _message(status: Status, dt: float) -> str:
-    t, steps, code = float(status.t), int(status.steps), int(status.code)
-    what = {
-        NONFINITE: f"the state became non-finite (NaN, inf or beyond the "
-        f"dtype's max**(1/3)) at t = {t:.6g} "
-        f"(step {steps}): the integration blew up. Try a smaller dt than {dt:g} or "
-        "an implicit solver such as diffrax.Kvaerno5()",
-        MAX_STEPS: f"the solver took max_steps = {steps} steps and stopped at "
-        f"t = {t:.6g} before t1; raise max_steps or loosen the tolerances",
-        SOLVER_FAILED: f"the ODE solver failed at t = {t:.6g} (step {steps}): the "
-        "step size collapsed or a nonlinear solve did not converge; try a smaller "
-        "dt, looser tolerances or an implicit solver",
-    }[code]
-    return (
-        f"particlejax.simulate: {what}. Pass throw=False to keep the trajectory up "
-        "to the failure (trajectory.completed())."
+# diffrax's outcomes as ours; any other is a failure of the solver.
+_OUTCOME_OF = (
+    (diffrax.RESULTS.successful, OK),
+    (diffrax.RESULTS.event_occurred, NONFINITE),  # the non-finite event
+    (diffrax.RESULTS.max_steps_reached, MAX_STEPS),
+)
+
+
+def _code(result) -> jax.Array:
+    """Status.code of a diffrax result, shape ()."""
+    return jnp.select(
+        [result == r for r, _ in _OUTCOME_OF],
+        [jnp.asarray(code) for _, code in _OUTCOME_OF],
+        jnp.asarray(SOLVER_FAILED),
     )
+
+
+_KEEP = (
+    "Pass throw=False to keep the trajectory up to the failure "
+    "(trajectory.completed())."
+)
 
 
 class _Plan(eqx.Module):
@@ -586,13 +580,17 @@ def simulate(
     status = traj.status
     if _checks.concrete(status.code):
         if status.code.ndim == 0 and int(status.code) != OK:
-            raise SimulationError(_message(status, dt))
+            raise SimulationError(f"{status.describe(dt)}. {_KEEP}")
         return traj
-    return eqx.error_if(
+    # Inside a trace the time is not known, the outcome is: its own message.
+    return eqx.branched_error_if(
         traj,
         status.code != OK,
-        "particlejax.simulate: the rollout failed (the state became non-finite or "
-        "the solver stopped early); a smaller dt or an implicit solver such as "
-        "diffrax.Kvaerno5() may help. Call with throw=False to get the time, the "
-        "reason and the trajectory up to the failure.",
+        status.code,
+        [
+            f"particlejax.simulate: {reason}; a smaller dt or an implicit solver "
+            "such as diffrax.Kvaerno5() may help. Call with throw=False to get the "
+            "time and the trajectory up to the failure."
+            for reason in REASONS.values()
+        ],
     )

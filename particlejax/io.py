@@ -1063,14 +1063,13 @@ def simulate_to_file(
     with _Lock(directory):
         manifest = _start(directory, settings, resume)
         status = _run(directory, manifest, scene, state0, grid, dt, simulate_kwargs)
+    final = _status_of(status)
     if throw and status["code"] != OK:
         raise SimulationError(
-            f"particlejax.simulate_to_file: {status['reason']} at t = "
-            f"{status['t']:.6g} (step {status['steps']}); the rows before it are in "
-            f"{directory} (pj.load). Try a smaller dt than {dt:g} or an implicit "
-            "solver such as diffrax.Kvaerno5()"
+            f"{final.describe(dt, 'particlejax.simulate_to_file')}. The rows before "
+            f"it are in {directory} (pj.load)."
         )
-    return _status_of(status)
+    return final
 
 
 def _start(directory: Path, settings: dict, resume: bool) -> dict:

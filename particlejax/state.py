@@ -55,24 +55,36 @@ class State(eqx.Module):
         return self.q.shape[-1]
 
 
-# Why a rollout stopped: the codes of `Status.code`.
-OK = 0
-NONFINITE = 1
-MAX_STEPS = 2
-SOLVER_FAILED = 3
-REASONS = {
-    OK: "completed",
-    NONFINITE: "the state became non-finite (the integration blew up)",
-    MAX_STEPS: "the solver reached max_steps before t1",
-    SOLVER_FAILED: "the ODE solver failed (step size collapsed or a nonlinear solve "
-    "did not converge)",
-}
+class Outcome(eqx.Enumeration):
+    """How a rollout ended, each outcome with its message (as diffrax's RESULTS).
+    `Status.code` holds the outcome's number, an int array (it batches, saves to a
+    file and crosses jax.vmap as one), and `Status.outcome` the member."""
+
+    completed = "completed"
+    nonfinite = "the state became non-finite (the integration blew up)"
+    max_steps = "the solver reached max_steps before t1"
+    solver_failed = (
+        "the ODE solver failed (step size collapsed or a nonlinear solve did not "
+        "converge)"
+    )
+
+
+# The outcomes in the order of their numbers, the codes of `Status.code`.
+OUTCOMES = (
+    Outcome.completed,
+    Outcome.nonfinite,
+    Outcome.max_steps,
+    Outcome.solver_failed,
+)
+OK, NONFINITE, MAX_STEPS, SOLVER_FAILED = range(len(OUTCOMES))
+REASONS = {code: Outcome[item] for code, item in enumerate(OUTCOMES)}
 
 
 class Status(eqx.Module):
     """How a rollout ended.
 
-    code: one of OK, NONFINITE, MAX_STEPS, SOLVER_FAILED (see `REASONS`), shape ().
+    code: the number of an `Outcome`: OK, NONFINITE, MAX_STEPS or SOLVER_FAILED
+    (messages in `REASONS`), shape ().
     t: the time the solver reached, shape ().
     steps: the number of solver steps taken, shape ().
     """
@@ -86,9 +98,31 @@ class Status(eqx.Module):
         return self.code == OK
 
     @property
+    def outcome(self) -> Outcome:
+        """The `Outcome` member (for a concrete, unbatched status)."""
+        return OUTCOMES[int(self.code)]
+
+    @property
     def reason(self) -> str:
         """A sentence for a concrete (unbatched) status."""
         return REASONS[int(self.code)]
+
+    def describe(self, dt: float | None = None, where: str = "particlejax.simulate"):
+        """The failure as one message naming the time, the step and what to try
+        (a concrete, unbatched status that is not OK); `where` names the caller."""
+        t, steps, code = float(self.t), int(self.steps), int(self.code)
+        smaller = "a smaller dt" if dt is None else f"a smaller dt than {dt:g}"
+        what = {
+            NONFINITE: "the state became non-finite (NaN, inf or beyond the dtype's "
+            f"max**(1/3)) at t = {t:.6g} (step {steps}): the integration blew up. "
+            f"Try {smaller} or an implicit solver such as diffrax.Kvaerno5()",
+            MAX_STEPS: f"the solver took max_steps = {steps} steps and stopped at "
+            f"t = {t:.6g} before t1; raise max_steps or loosen the tolerances",
+            SOLVER_FAILED: f"the ODE solver failed at t = {t:.6g} (step {steps}): "
+            "the step size collapsed or a nonlinear solve did not converge; try "
+            f"{smaller}, looser tolerances or an implicit solver",
+        }.get(code, REASONS.get(code, f"unknown outcome {code}"))
+        return f"{where}: {what}"
 
 
 def in_range(x):

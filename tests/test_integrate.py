@@ -156,8 +156,13 @@ def test_stiff_spring_with_euler_raises_the_blow_up_error():
 def test_blow_up_inside_jit_raises_too():
     scene, state0 = pj.scenes.spring(ks=1e6)
     run = jax.jit(lambda s: pj.simulate(scene, s, 10.0, 1e-2, solver=diffrax.Euler()).q)
-    with pytest.raises(Exception, match="non-finite"):
+    # Inside jit the message is the outcome's own (pj.state.Outcome), not a
+    # catch-all: a blow-up and a step cap say different things.
+    with pytest.raises(Exception, match=r"non-finite \(the integration blew up\)"):
         jax.block_until_ready(run(state0))
+    capped = jax.jit(lambda s: pj.simulate(scene, s, 1.0, 1e-2, max_steps=5).q)
+    with pytest.raises(Exception, match="reached max_steps before t1"):
+        jax.block_until_ready(capped(state0))
 
 
 def test_throw_false_keeps_rows_before_a_blow_up():
