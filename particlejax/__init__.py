@@ -26,6 +26,7 @@ from .ensemble import ensemble
 from .fit import fit
 from .forces import Drag, Force, Gravity, NBodyGravity, Potential, Springs
 from .integrate import RK4, SimulationError, simulate
+from .integrators import RATTLE, FastProjection
 from .io import load, save, simulate_to_file
 from .multipliers import CG, Auto, Baumgarte, Dense, MultiplierSolver, Tridiagonal
 from .scene import Scene
