@@ -5,6 +5,7 @@ current iterate, so at the end of the step."""
 
 from __future__ import annotations
 
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -38,6 +39,10 @@ class FastProjection(_base.AbstractProjection):
     rods); None means eps**0.75 times (1 + max |q|).
     max_iters: Newton iterations per step before the step fails (a solver failure
     that `pj.simulate` reports with its time).
+
+    Not differentiable (`jax.grad` and `jax.jvp` raise a ValueError that says
+    why): the iteration's limit is not the root of one equation, so there is
+    nothing to differentiate implicitly, and unrolling it is refused.
     """
 
     tol: float | None = eqx.field(static=True, default=None)
@@ -61,9 +66,43 @@ class FastProjection(_base.AbstractProjection):
             y1 = State(q_pred, v_free)
             return self._finish(y0, y1, _base.outcome(jnp.zeros(()), 1.0))
         tol = _base.default_tol(q0) if self.tol is None else self.tol
-        q1, error, _ = _fast_projection(scene, q_pred, tol, self.max_iters)
+        q1, error = _no_reverse(scene, q_pred, tol, self.max_iters)
         v1 = _base.project_velocity(scene, q1, (q1 - q0) / h)
         return self._finish(y0, State(q1, v1), _base.outcome(error, tol))
+
+
+def _no_reverse(scene, q, tol, max_iters):
+    """`_fast_projection` of q, with a derivative that raises instead of unrolling
+    the iterations (`REVERSE_MODE` says why)."""
+    frozen = jax.tree_util.tree_map(
+        lambda x: jax.lax.stop_gradient(x) if eqx.is_inexact_array(x) else x, scene
+    )
+    q1, error, _ = _fast_projection(frozen, jax.lax.stop_gradient(q), tol, max_iters)
+    arrays = [x for x in jax.tree_util.tree_leaves(scene) if eqx.is_inexact_array(x)]
+    return q1 + _refuse(q, arrays), error
+
+
+@jax.custom_jvp
+def _refuse(x, others):
+    """Zeros like x, whose derivative (in x or in `others`) raises."""
+    return jnp.zeros_like(x)
+
+
+@_refuse.defjvp
+def _refuse_jvp(primals, tangents):
+    raise ValueError(REVERSE_MODE)
+
+
+# The iterate's limit depends on the path the iterations took (every point of
+# C = 0 is a fixed point), so there is no equation to differentiate implicitly;
+# the exact gradient would need the iterations unrolled.
+REVERSE_MODE = (
+    "pj.FastProjection: gradients are not available: the fast "
+    "projection's result is not the root of one equation (every point of C = 0 is "
+    "a fixed point of its iteration), so it cannot be differentiated implicitly, "
+    "and its iterations are not unrolled. Use pj.RATTLE() (its projection is "
+    "differentiated implicitly) or pj.RK4() for gradients."
+)
 
 
 def _fast_projection(scene, q, tol, max_iters):

@@ -112,10 +112,10 @@ def _shake(scene, q_tilde, jac0, tol, max_iters):
         mu, r, _ = jax.lax.while_loop(cond, body, (mu0, f(mu0), jnp.array(0)))
         return mu, jnp.max(jnp.abs(r))
 
-    def tangent_solve(g, y):
-        # Richardson on g(x) = y preconditioned by J0 W J0^T: g is J1 W J0^T or its
-        # transpose, whose spectra relative to J0 W J0^T are the Newton iteration's,
-        # so it converges wherever the forward iteration did.
+    def richardson(g, y):
+        # x <- x + P^-1 (y - g x) with P = J0 W J0^T: g is J1 W J0^T or its
+        # transpose, whose spectra relative to P are the Newton iteration's, so
+        # it converges wherever the forward iteration did.
         rtol = float(jnp.finfo(dtype).eps) ** 0.75
         scale = jnp.max(jnp.abs(y), initial=0.0)
 
@@ -131,6 +131,13 @@ def _shake(scene, q_tilde, jac0, tol, max_iters):
         x0 = precondition(y)
         x, _, _ = jax.lax.while_loop(cond, body, (x0, y - g(x0), jnp.array(0)))
         return x
+
+    def tangent_solve(g, y):
+        # A custom linear solve, so reverse mode transposes it (into the same
+        # iteration on g^T) instead of differentiating the loop.
+        return jax.lax.custom_linear_solve(
+            g, y, solve=richardson, transpose_solve=richardson
+        )
 
     mu0 = jnp.zeros(jac0.m, dtype)
     return jax.lax.custom_root(f, mu0, newton, tangent_solve, has_aux=True)
