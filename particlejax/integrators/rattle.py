@@ -110,7 +110,12 @@ def _shake(scene, q_tilde, jac0, tol, max_iters):
             return mu, f(mu), k + 1
 
         mu, r, _ = jax.lax.while_loop(cond, body, (mu0, f(mu0), jnp.array(0)))
-        return mu, jnp.max(jnp.abs(r))
+        err = jnp.max(jnp.abs(r))
+        # A diverged iteration hands back a finite mu (its failure travels in
+        # err): the implicit derivative is then taken at a finite point, so the
+        # reverse pass of a failed rollout stays finite.
+        finite = jnp.isfinite(err) & jnp.all(jnp.isfinite(mu))
+        return jnp.where(finite, mu, mu0), jnp.where(finite, err, jnp.inf)
 
     def richardson(g, y):
         # x <- x + P^-1 (y - g x) with P = J0 W J0^T: g is J1 W J0^T or its
