@@ -103,7 +103,10 @@ def test_rattle_energy_error_stays_bounded_on_a_long_run():
     e = np.asarray(pj.energy(scene, traj))
     err = np.abs(e - e[0])
     quarter = len(err) // 4
-    print("energy error per quarter", [err[k * quarter : (k + 1) * quarter].max() for k in range(4)])
+    print(
+        "energy error per quarter",
+        [err[k * quarter : (k + 1) * quarter].max() for k in range(4)],
+    )
     # Bounded, and no drift: the last quarter no worse than the first.
     assert err.max() <= 1e-2 * 2 * 9.81  # of 2 m g L
     assert err[-quarter:].max() <= 1.5 * err[:quarter].max()

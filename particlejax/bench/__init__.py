@@ -11,6 +11,9 @@ Sections (all by default):
     drift      constraint drift against Baumgarte gains (drift.py)
     perf       the performance bar: chain(8), float64, RK4, dt = 1e-3, against
                plain NumPy (perf.py, numpy_chain.py)
+    large_steps  (only when named) the rod cloth at dt = 1/60 s: FastProjection
+               against RK4 and MuJoCo's flex cloth (large_steps.py; also
+               `python -m particlejax.bench.large_steps` with its own options)
 
 Writes DIR/results.json (everything), one CSV a table, and PNG charts
 (`particlejax.charts`). Runs in float64. --quick is a subset for a smoke run
@@ -40,7 +43,11 @@ def _parser():
     p.add_argument("--quick", action="store_true", help="a small subset (< 3 min)")
     p.add_argument("--out", default="bench-results", help="output folder")
     p.add_argument(
-        "--only", nargs="+", choices=SECTIONS, default=None, help="sections to run"
+        "--only",
+        nargs="+",
+        choices=SECTIONS + ("large_steps",),
+        default=None,
+        help="sections to run",
     )
     p.add_argument(
         "--problems", nargs="+", default=None, help="work-precision problems"
@@ -202,6 +209,17 @@ def main(argv: list[str] | None = None) -> int:
             marginal=not quick,
             log=log,
         )
+
+    if "large_steps" in sections:
+        from . import large_steps
+
+        log("large steps: rod cloths at dt = 1/60 s")
+        argv = ["--out", args.out, "--repeats", str(args.repeats or 1)]
+        if quick:
+            argv += ["--sizes", "8", "--seconds", "1", "--rk4-seconds", "0.2"]
+        large_steps.main(argv)
+        with open(os.path.join(args.out, "large_steps.json")) as f:
+            results["large_steps"] = json.load(f)
 
     results["wall_s"] = time.perf_counter() - start
     with open(os.path.join(args.out, "results.json"), "w") as f:

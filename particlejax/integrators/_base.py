@@ -11,8 +11,8 @@ from __future__ import annotations
 from typing import ClassVar
 
 import diffrax
-from diffrax._term import WrapTerm  # diffrax wraps every term it is given
 import jax.numpy as jnp
+from diffrax._term import WrapTerm  # diffrax wraps every term it is given
 
 from ..dynamics import VectorField
 from ..multipliers import linearize
@@ -115,4 +115,3 @@ class AbstractProjection(diffrax.AbstractSolver):
     def _finish(self, y0: State, y1: State, result):
         dense_info = dict(y0=y0, y1=y1)
         return y1, None, dense_info, None, result
-

@@ -5,7 +5,6 @@ current iterate, so at the end of the step."""
 
 from __future__ import annotations
 
-
 import equinox as eqx
 import jax
 import jax.numpy as jnp
