@@ -35,7 +35,9 @@ def _strain(scene, q):
     return jnp.max(jnp.abs(d / rod.length - 1), axis=-1)
 
 
-def fast_projection(n: int, seconds: float, strain: float, repeats: int, log=print):
+def fast_projection(
+    n: int, seconds: float, strain: float, repeats: int, max_iters=200, log=print
+):
     """FastProjection on the n x n rod cloth for `seconds` at dt = 1/60."""
     import jax
 
@@ -43,16 +45,17 @@ def fast_projection(n: int, seconds: float, strain: float, repeats: int, log=pri
 
     scene, state0 = pj.scenes.cloth(n, n)
     spacing = float(scene.constraints[1].length[0])
-    solver = pj.FastProjection(tol=strain * spacing, max_iters=200)
+    solver = pj.FastProjection(tol=strain * spacing, max_iters=max_iters)
     run = lambda: pj.simulate(scene, state0, seconds, FRAME, solver=solver, throw=False)
     start = time.perf_counter()
     traj = jax.block_until_ready(run())
     first = time.perf_counter() - start
-    frames = int(round(seconds / FRAME))
     times = []
     for _ in range(repeats):
         start = time.perf_counter()
         traj = jax.block_until_ready(run())
+        # Per frame actually taken: a failed run stops early.
+        frames = max(1, round(float(traj.status.t) / FRAME))
         times.append((time.perf_counter() - start) / frames)
     ok = bool(traj.status.ok)
     done = traj.completed()
@@ -200,6 +203,7 @@ def main(argv=None) -> int:
     p.add_argument("--rk4-seconds", type=float, default=0.5)
     p.add_argument("--strain", type=float, default=5e-4)
     p.add_argument("--repeats", type=int, default=1)
+    p.add_argument("--max-iters", type=int, default=200)
     p.add_argument("--no-rk4", action="store_true")
     p.add_argument("--no-mujoco", action="store_true")
     p.add_argument("--out", default="bench-results")
@@ -213,14 +217,19 @@ def main(argv=None) -> int:
     load = os.getloadavg()[0]
     print(f"large steps: load average {load:.1f} on {os.cpu_count()} cores", flush=True)
     for n, s in zip(args.sizes, seconds, strict=False):
-        rows.append(fast_projection(n, s, args.strain, args.repeats))
+        rows.append(fast_projection(n, s, args.strain, args.repeats, args.max_iters))
         if not args.no_mujoco:
             row = mujoco_flex(n, s)
             if row is not None:
                 rows.append(row)
         if not args.no_rk4 and n <= 32:
             rows.append(rk4(n, args.rk4_seconds))
-    result = {"load_average": load, "strain_tolerance": args.strain, "rows": rows}
+    result = {
+        "load_average": load,
+        "strain_tolerance": args.strain,
+        "max_iters": args.max_iters,
+        "rows": rows,
+    }
     os.makedirs(args.out, exist_ok=True)
     with open(os.path.join(args.out, "large_steps.json"), "w") as f:
         json.dump(result, f, indent=1)
