@@ -24,7 +24,10 @@ class FastProjection(_base.AbstractProjection):
     until max |C(q_k)| <= tol (q1 = that q_k); P(q) is the M-orthogonal projection
     onto J(q) v = 0. Each iteration is one multiplier solve (`scene.multipliers`:
     the sparse CG with its preconditioner for cloths); the iterations converge
-    quadratically, from any predictor close enough to the manifold.
+    quadratically from a predictor close to the manifold, but only linearly where
+    J W J^T is nearly singular (a pinned row of rods pulled nearly taut, as the
+    first row of `pj.scenes.cloth` under its weight): there each frame can take
+    many iterations, and `max_iters` must be raised (README, "Large steps").
 
     When to pick it: taut constrained scenes at large steps, a rod cloth at
     animation frame rates (dt = 1/60) above all. Taking the direction at the end
