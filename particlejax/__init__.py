@@ -50,6 +50,8 @@ _EXPORTS = {
     "RK4": "integrate",
     "SimulationError": "integrate",
     "simulate": "integrate",
+    "FastProjection": "integrators",
+    "RATTLE": "integrators",
     "FileError": "io",
     "load": "io",
     "save": "io",
@@ -128,6 +130,7 @@ if TYPE_CHECKING:  # the same names, for type checkers and editors
     from .fit import fit
     from .forces import Drag, Force, Gravity, NBodyGravity, Potential, Springs
     from .integrate import RK4, SimulationError, simulate
+    from .integrators import RATTLE, FastProjection
     from .io import FileError, load, save, simulate_to_file
     from .multipliers import (
         CG,
