@@ -64,6 +64,9 @@ SOLVERS = {
     "dopri5": ("diffrax.Dopri5", True),
     "dopri8": ("diffrax.Dopri8", True),
     "kvaerno5": ("diffrax.Kvaerno5", True),
+    # Position-level projection (pj.integrators): exact constraints, large steps.
+    "rattle": ("particlejax.RATTLE", False),
+    "fast-projection": ("particlejax.FastProjection", False),
 }
 RTOL, ATOL = 1e-6, 1e-8  # the adaptive solvers' defaults
 
