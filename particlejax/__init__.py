@@ -42,6 +42,7 @@ _EXPORTS = {
     "ensemble": "ensemble",
     "fit": "fit",
     "Drag": "forces",
+    "Floor": "forces",
     "Force": "forces",
     "Gravity": "forces",
     "NBodyGravity": "forces",
@@ -128,7 +129,15 @@ if TYPE_CHECKING:  # the same names, for type checkers and editors
     )
     from .ensemble import ensemble
     from .fit import fit
-    from .forces import Drag, Force, Gravity, NBodyGravity, Potential, Springs
+    from .forces import (
+        Drag,
+        Floor,
+        Force,
+        Gravity,
+        NBodyGravity,
+        Potential,
+        Springs,
+    )
     from .integrate import RK4, SimulationError, simulate
     from .integrators import RATTLE, FastProjection
     from .io import FileError, load, save, simulate_to_file

@@ -221,3 +221,29 @@ class Potential(Force):
         shape = jax.eval_shape(self.U, q).shape
         if shape != ():
             raise ValueError(f"Potential.U must return a scalar, got shape {shape}")
+
+
+class Floor(Force):
+    """A penalty floor y = height (axis 1): a one-sided spring of stiffness ks that
+    pushes particles up out of y < height,
+
+        U = ks / 2 sum_i min(y_i - height, 0)^2,   F_i = -ks min(y_i - height, 0) e_y.
+
+    height: shape (); ks: stiffness >= 0, shape ().
+    """
+
+    height: Float[Array, ""]
+    ks: Float[Array, ""]
+
+    def __init__(self, height=0.0, ks=5e3):
+        self.height = _checks.as_float("Floor.height", height, ndim=0)
+        self.ks = _checks.as_float("Floor.ks", ks, ndim=0)
+        _checks.check_nonnegative("Floor.ks", self.ks)
+
+    def force(self, t, q, v, mass):
+        depth = jnp.minimum(q[:, 1] - self.height, 0.0)
+        return jnp.zeros_like(q).at[:, 1].set(-self.ks * depth)
+
+    def potential(self, q, mass):
+        depth = jnp.minimum(q[:, 1] - self.height, 0.0)
+        return 0.5 * self.ks * jnp.sum(depth**2)

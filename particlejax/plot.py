@@ -27,7 +27,7 @@ import numpy as np
 from .constraints import OnCircle, OnSurface, Pin, Rod
 from .diagnostics import energy as _energy
 from .diagnostics import violation as _violation
-from .forces import Potential, Springs
+from .forces import Floor, Springs
 from .scene import Scene
 from .state import State, Trajectory
 
@@ -91,14 +91,8 @@ def _zigzag(a, b, turns: int = 6, width: float = 0.06):
 
 
 def _floors(scene: Scene):
-    """Heights of the scene's penalty floors (pj.scenes.Floor), for d = 2."""
-    from .scenes import Floor
-
-    return [
-        float(f.U.height)
-        for f in scene.forces
-        if isinstance(f, Potential) and isinstance(f.U, Floor)
-    ]
+    """Heights of the scene's penalty floors (`pj.Floor`), for d = 2."""
+    return [float(f.height) for f in scene.forces if isinstance(f, Floor)]
 
 
 def _limits(scene: Scene, points: np.ndarray, view):

@@ -21,7 +21,7 @@ from jaxtyping import Array, Float
 
 from .constraints import OnCircle, OnSurface, Pin, Rod
 from .diagnostics import project
-from .forces import Drag, Gravity, NBodyGravity, Potential, Springs
+from .forces import Drag, Floor, Gravity, NBodyGravity, Springs
 from .multipliers import MultiplierSolver
 from .scene import Scene
 from .state import State
@@ -431,18 +431,6 @@ def tinkertoy(
     return scene, State(jnp.asarray(q))
 
 
-class Floor(eqx.Module):
-    """A penalty floor: U(q) = ks / 2 sum_i min(y_i - height, 0)^2, a one-sided
-    spring that pushes particles up out of y < height (d = 2: y is axis 1)."""
-
-    ks: Float[Array, ""]
-    height: Float[Array, ""]
-
-    def __call__(self, q: Float[Array, "n d"]) -> Float[Array, ""]:
-        depth = jnp.minimum(q[:, 1] - self.height, 0.0)
-        return 0.5 * self.ks * jnp.sum(depth**2)
-
-
 def jelly(
     rows: int = 4,
     cols: int = 4,
@@ -478,7 +466,7 @@ def jelly(
     forces = [
         Gravity([0.0, -g]),
         Springs(i, j, np.linalg.norm(q[i] - q[j], axis=-1), ks, kd),
-        Potential(Floor(jnp.asarray(floor_ks, dtype=float), jnp.zeros(()))),
+        Floor(0.0, floor_ks),
     ]
     scene = Scene(jnp.full(n, _check_positive("mass", mass) / n), forces)
     return scene, State(jnp.asarray(q))

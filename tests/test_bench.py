@@ -138,7 +138,7 @@ def test_scale_missing_is_a_clear_message(monkeypatch, capsys):
 
 
 def test_charts_draw_every_section():
-    from particlejax import charts
+    from particlejax.bench import charts
 
     theory = stability.theory(["Euler", "RK4", "SemiImplicitEuler"])
     fig = charts.amplification(theory)

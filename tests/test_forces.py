@@ -3,6 +3,7 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 import particlejax as pj
 
@@ -18,6 +19,7 @@ def test_conservative_forces_are_minus_the_gradient_of_their_potential():
         pj.Springs([0, 1, 2], [1, 2, 3], [0.5, 1.0, 1.5], [10.0, 20.0, 30.0]),
         pj.NBodyGravity(2.0, softening=0.1),
         pj.Potential(lambda q: jnp.sum(q**4)),
+        pj.Floor(height=0.2, ks=50.0),  # Q has y above and below 0.2
     ]
     for force in forces:
         F = force.force(0.0, Q, jnp.zeros_like(Q), M)
@@ -64,3 +66,11 @@ def test_nbody_newton_third_law_and_inverse_square():
 def test_drag_per_particle():
     F = pj.Drag(jnp.array([1.0, 2.0, 0.0, 4.0])).force(0.0, Q, V, M)
     np.testing.assert_allclose(F, -jnp.array([1.0, 2.0, 0.0, 4.0])[:, None] * V)
+
+
+def test_floor_pushes_up_only_below_its_height():
+    floor = pj.Floor(height=0.0, ks=100.0)
+    q = jnp.array([[0.0, -0.01], [1.0, 0.3]])
+    F = floor.force(0.0, q, jnp.zeros_like(q), jnp.ones(2))
+    np.testing.assert_allclose(F, [[0.0, 1.0], [0.0, 0.0]], atol=1e-14)
+    assert float(floor.potential(q, jnp.ones(2))) == pytest.approx(0.5 * 100 * 1e-4)

@@ -258,7 +258,7 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
 
 def write_charts(results: dict, out: str, log=print) -> list[str]:
     """Every chart the results allow, as PNG files in `out`; their paths."""
-    from .. import charts
+    from . import charts
 
     made = []
 
