@@ -3,7 +3,9 @@ scene parameter), sharded over every visible device with `jax.sharding`.
 
 The same code runs on one CPU, on several CPU devices
 (XLA_FLAGS=--xla_force_host_platform_device_count=N) or on several GPUs; across
-hosts, call `jax.distributed.initialize()` first and `jax.devices()` spans them.
+processes and hosts, every process calls `pj.distributed.initialize()` first and
+then the same `ensemble`: `jax.devices()` spans them all and the result is a
+global array that `pj.distributed.gather` fetches whole.
 """
 
 from __future__ import annotations
@@ -16,6 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
+from .distributed import gather
 from .integrate import SimulationError, simulate
 from .scene import Scene
 from .state import OK, REASONS, State, Trajectory
@@ -70,14 +73,20 @@ def ensemble(
     vary, values: an optional sweep of one scene parameter: `vary` selects it (as
     for `eqx.tree_at`, e.g. `lambda s: s.forces[0].ks`) and `values` holds one
     value per member, leading axis b.
-    devices: the devices to shard the batch over; default all of `jax.devices()`.
-    The batch is padded to a multiple of their number and the padding dropped.
-    throw: raise `SimulationError` naming the failed members; with throw=False
-    each member's `status` says how it ended.
+    devices: the devices to shard the batch over; default all of `jax.devices()`,
+    which after `pj.distributed.initialize()` are every process's devices (then
+    every process must make the same call with the same inputs). The batch is
+    padded to a multiple of their number and the padding dropped.
+    throw: raise `SimulationError` naming the failed members (across processes,
+    every process raises the same error); with throw=False each member's `status`
+    says how it ended.
     simulate_options: as for `pj.simulate` (solver, save_every, ...).
 
     Returns a `pj.Trajectory` whose every field has the leading batch axis b:
-    t (b, T), q and v (b, T, n, d).
+    t (b, T), q and v (b, T, n, d), sharded over `devices` along b. When those
+    span several processes each field is a global `jax.Array` of which a process
+    holds only its own members (`pj.distributed.local_members`);
+    `pj.distributed.gather(traj)` gives every process the whole batch.
     """
     if not isinstance(states, State):
         raise TypeError(f"states: expected a pj.State, got {type(states).__name__}")
@@ -119,13 +128,16 @@ def ensemble(
     if pad:
         traj = jax.tree_util.tree_map(lambda x: x[:b], traj)
     if throw:
-        codes = np.asarray(traj.status.code)
+        # Gathered (a collective, when the batch spans processes): every process
+        # sees every member's status, so all raise the same error or none does.
+        status = gather(traj.status)
+        codes = status.code
         failed = np.flatnonzero(codes != OK)
         if failed.size:
             k = int(failed[0])
             raise SimulationError(
                 f"particlejax.ensemble: {failed.size} of {b} rollouts failed; the "
-                f"first, member {k}, at t = {float(traj.status.t[k]):.6g}: "
+                f"first, member {k}, at t = {float(status.t[k]):.6g}: "
                 f"{REASONS[int(codes[k])]}. Pass throw=False to keep every "
                 "trajectory with its status."
             )

@@ -1,0 +1,243 @@
+"""Ensembles across processes and hosts with `jax.distributed`, and a launcher for
+local processes.
+
+Every process runs the same script (JAX's multi-controller model): it calls
+`initialize()` before any other JAX work, builds the same inputs and makes the
+same `pj.ensemble` call; `jax.devices()` then lists every process's devices and
+the batch is sharded over all of them. The trajectory that comes back is one
+global `jax.Array` per field: each process holds only its own members
+(`local_members`), and `gather` fetches the whole batch onto every process.
+
+    python -m particlejax.distributed --processes 2 --devices-per-process 2 \\
+        -- python sweep.py
+
+starts the processes on this machine, each with its own forced host (CPU)
+devices, the coordinator on the loopback address, and the environment
+`initialize()` reads. Under SLURM (or Open MPI, Kubernetes, Cloud TPU) no launcher
+is needed: `srun python sweep.py` and `initialize()` calls
+`jax.distributed.initialize()`, which reads the cluster's own environment.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+
+import numpy as np
+
+# jax is imported inside the functions that use it: the launcher never loads it.
+
+# What the launcher sets in each process's environment; JAX itself reads
+# JAX_COORDINATOR_ADDRESS and JAX_COORDINATOR_BIND_ADDRESS, not the other two.
+NUM_PROCESSES = "PARTICLEJAX_NUM_PROCESSES"
+PROCESS_ID = "PARTICLEJAX_PROCESS_ID"
+COORDINATOR = "JAX_COORDINATOR_ADDRESS"
+BIND = "JAX_COORDINATOR_BIND_ADDRESS"
+DEVICES_FLAG = "--xla_force_host_platform_device_count"
+
+
+def initialize() -> None:
+    """Join this process to the others: `jax.distributed.initialize` with what the
+    launcher set (coordinator address, number of processes, this process's index),
+    or, without the launcher, with no arguments, so JAX detects a SLURM, Open MPI,
+    Kubernetes or Cloud TPU allocation itself. Call it first, before any other JAX
+    computation. On CPU the processes exchange data with gloo, JAX's default CPU
+    collectives (`jax_cpu_collectives_implementation`), which needs no setting."""
+    import jax
+
+    if PROCESS_ID not in os.environ:
+        jax.distributed.initialize()
+        return
+    jax.distributed.initialize(
+        coordinator_address=os.environ[COORDINATOR],
+        num_processes=int(os.environ[NUM_PROCESSES]),
+        process_id=int(os.environ[PROCESS_ID]),
+        coordinator_bind_address=os.environ.get(BIND),
+    )
+
+
+def _fetch(x):
+    """`x` as a NumPy array on this process. An array that spans other processes'
+    devices is all-gathered: a collective, so every process must call it."""
+    import jax
+
+    if not isinstance(x, jax.Array) or x.is_fully_addressable:
+        return np.asarray(x)
+    from jax.experimental import multihost_utils
+
+    return np.asarray(multihost_utils.process_allgather(x, tiled=True))
+
+
+def gather(tree):
+    """Every array leaf of `tree` (a `pj.Trajectory` from `pj.ensemble`, say) as a
+    whole NumPy array on every process, e.g. q of shape (b, T, n, d) with all b
+    members. A collective when the leaves span several processes: call it in every
+    process, in the same order. Leaves on this process's devices are copied as
+    they are."""
+    import jax
+
+    return jax.tree_util.tree_map(_fetch, tree)
+
+
+def local_members(tree) -> tuple[np.ndarray, object]:
+    """The batch members this process holds, without communication: (indices,
+    the tree with each leaf cut to those members as a NumPy array). `indices` are
+    positions in the leading (batch) axis of the global arrays, in increasing
+    order; over all processes they cover the batch (a member held by two
+    processes, as after padding, is listed by both)."""
+    import jax
+
+    leaves, treedef = jax.tree_util.tree_flatten(tree)
+    arrays = [x for x in leaves if isinstance(x, jax.Array) and x.ndim > 0]
+    if not arrays:
+        raise ValueError("tree: no batched arrays")
+    b = arrays[0].shape[0]
+
+    def rows(x):
+        held = np.zeros(b, bool)
+        for shard in x.addressable_shards:
+            held[shard.index[0] if shard.index else slice(None)] = True
+        return held
+
+    held = rows(arrays[0])
+    indices = np.flatnonzero(held)
+
+    def cut(x):
+        if not isinstance(x, jax.Array) or x.ndim == 0:
+            return x
+        if x.shape[0] != b or not np.array_equal(rows(x), held):
+            raise ValueError("tree: leaves are not sharded alike over the batch axis")
+        out = np.empty(x.shape, x.dtype)
+        for shard in x.addressable_shards:
+            out[shard.index] = np.asarray(shard.data)
+        return out[indices]
+
+    return indices, jax.tree_util.tree_unflatten(treedef, [cut(x) for x in leaves])
+
+
+def free_port() -> int:
+    """A TCP port free on the loopback address now (the system's choice)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def environment(process_id: int, processes: int, port: int, devices: int | None):
+    """The environment of local process `process_id` of `processes`: the
+    coordinator on 127.0.0.1:`port` (bound there only, not on every interface as
+    JAX's default bind address would be) and, when `devices` is given, that many
+    forced host devices on the CPU."""
+    env = dict(os.environ)
+    address = f"127.0.0.1:{port}"
+    env.update(
+        {
+            COORDINATOR: address,
+            BIND: address,
+            NUM_PROCESSES: str(processes),
+            PROCESS_ID: str(process_id),
+        }
+    )
+    if devices is not None:
+        flags = [f for f in env.get("XLA_FLAGS", "").split() if DEVICES_FLAG not in f]
+        env["XLA_FLAGS"] = " ".join([*flags, f"{DEVICES_FLAG}={devices}"])
+        env["JAX_PLATFORMS"] = "cpu"
+    return env
+
+
+def _stop(procs) -> None:
+    for p in procs:
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGKILL)
+    for p in procs:
+        p.wait()
+
+
+def launch(command, processes, devices=None, port=None, timeout=None) -> int:
+    """Run `command` (a list of arguments) as `processes` local processes, each
+    with `environment(k, ...)`, and wait for them. When one fails (or `timeout`
+    seconds pass) the others are killed, rather than left waiting on a collective
+    for the failed one. Returns 0 when every process succeeded, else the first
+    failure's exit status (124 for the timeout)."""
+    if processes < 1:
+        raise ValueError(f"processes: expected at least 1, got {processes}")
+    if devices is not None and devices < 1:
+        raise ValueError(f"devices: expected at least 1, got {devices}")
+    if not command:
+        raise ValueError("command: nothing to run")
+    port = free_port() if port is None else port
+    procs = [
+        subprocess.Popen(
+            command,
+            env=environment(k, processes, port, devices),
+            start_new_session=True,  # its own process group: killed with its children
+        )
+        for k in range(processes)
+    ]
+    deadline = None if timeout is None else time.monotonic() + timeout
+    try:
+        while True:
+            codes = [p.poll() for p in procs]
+            failed = [c for c in codes if c not in (None, 0)]
+            if failed:
+                return failed[0] if failed[0] > 0 else 128 - failed[0]
+            if all(c == 0 for c in codes):
+                return 0
+            if deadline is not None and time.monotonic() > deadline:
+                print(
+                    f"particlejax.distributed: killed after {timeout:g} s",
+                    file=sys.stderr,
+                )
+                return 124
+            time.sleep(0.05)
+    finally:
+        _stop(procs)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="python -m particlejax.distributed",
+        description="Run COMMAND as several local JAX processes joined by "
+        "jax.distributed (coordinator on 127.0.0.1); the script calls "
+        "pj.distributed.initialize() first.",
+        epilog="example: python -m particlejax.distributed --processes 2 "
+        "--devices-per-process 2 -- python sweep.py",
+    )
+    parser.add_argument("--processes", type=int, required=True, metavar="N")
+    parser.add_argument(
+        "--devices-per-process",
+        type=int,
+        metavar="D",
+        help="D forced host (CPU) devices in each process; default: each "
+        "process's own devices",
+    )
+    parser.add_argument(
+        "--port", type=int, help="coordinator port; default: a free one"
+    )
+    parser.add_argument("--timeout", type=float, metavar="SECONDS")
+    parser.add_argument("command", nargs=argparse.REMAINDER, metavar="-- COMMAND")
+    args = parser.parse_args(argv)
+    command = args.command[1:] if args.command[:1] == ["--"] else args.command
+    for name in ("processes", "devices_per_process"):
+        value = getattr(args, name)
+        if value is not None and value < 1:
+            parser.error(
+                f"--{name.replace('_', '-')}: expected at least 1, got {value}"
+            )
+    if not command:
+        parser.error("no command to run (give it after --)")
+    # A SIGTERM to the launcher (a scheduler's, a test's timeout) ends its
+    # processes too, as `launch` kills them on the way out: each runs in a session
+    # of its own, out of reach of a signal to the launcher's process group.
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(128 + signal.SIGTERM))
+    return launch(
+        command, args.processes, args.devices_per_process, args.port, args.timeout
+    )
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,204 @@
+"""`pj.ensemble` across processes: two local processes joined by jax.distributed
+(coordinator on 127.0.0.1, gloo CPU collectives), two forced host devices each,
+one batch sharded over all four devices. The README's recipe runs as written and
+its gathered result equals this process's one-device run bit for bit (float64);
+a member that blows up makes both processes raise the same error (float32). The
+launcher's own behaviour (loopback environment, a failure ends the others) is
+tested without JAX."""
+
+import os
+import re
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+import particlejax as pj
+from particlejax import distributed
+
+ROOT = Path(__file__).resolve().parents[1]
+README = ROOT / "README.md"
+HEADING = "#### Across processes and hosts"
+LIMIT = 150  # seconds for one two-process run on a loaded 2-core machine
+
+
+def readme_recipe() -> tuple[str, str]:
+    """The script and the command of the README's multi-process recipe."""
+    text = README.read_text()
+    start = text.index(HEADING)
+    script = re.search(r"```python\n(.*?)```", text[start:], re.S)
+    command = re.search(r"```bash\n(.*?)```", text[start:], re.S)
+    assert script and command, "README: no recipe under " + HEADING
+    return script.group(1), command.group(1).strip()
+
+
+def run(command, cwd, shell=False):
+    """`command` in its own session, PYTHONPATH on this checkout and this
+    interpreter first on PATH; killed (with the processes it started) after
+    LIMIT seconds."""
+    env = dict(
+        os.environ,
+        PYTHONPATH=str(ROOT),
+        PATH=os.pathsep.join([str(Path(sys.executable).parent), os.environ["PATH"]]),
+    )
+    env.pop("XLA_FLAGS", None)
+    proc = subprocess.Popen(
+        command,
+        cwd=cwd,
+        env=env,
+        shell=shell,
+        start_new_session=True,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    try:
+        out, _ = proc.communicate(timeout=LIMIT)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGTERM)  # the launcher kills its processes
+        out, _ = proc.communicate(timeout=30)
+        pytest.fail(f"timed out after {LIMIT} s:\n{out[-3000:]}")
+    return proc.returncode, out
+
+
+def test_readme_recipe_equals_one_process_bit_for_bit(tmp_path):
+    script, command = readme_recipe()
+    assert command.startswith("python -m particlejax.distributed --processes 2 ")
+    (tmp_path / "sweep.py").write_text(script)
+    code, out = run(command, tmp_path, shell=True)
+    assert code == 0, out[-3000:]
+    q = np.load(tmp_path / "q.npy")
+
+    # The same batch in this process (x64 on), on one device: 8 members at once
+    # where each distributed device ran 2; the same compiled arithmetic per member.
+    scene, _ = pj.scenes.chain(3)
+    angles = np.linspace(0.2, 1.4, 8)
+    states = pj.State(np.stack([pj.scenes.chain(3, angle=a)[1].q for a in angles]))
+    one = pj.ensemble(
+        scene, states, 0.05, 1e-3, save_every=10, devices=jax.devices()[:1]
+    )
+    assert q.shape == (8, 6, 4, 2) and q.dtype == np.float64
+    np.testing.assert_array_equal(q, np.asarray(one.q))
+    assert np.ptp(q[:, -1], axis=0).max() > 0.1  # the members differ
+
+
+BLOWUP = textwrap.dedent(
+    """
+    import json, sys
+    import jax, jax.numpy as jnp, numpy as np
+    import particlejax as pj
+
+    pj.distributed.initialize()  # float32: x64 stays off
+    k = jax.process_index()
+    scene, state0 = pj.scenes.spring()
+    ks = jnp.array([10.0, 20.0, 1e7, 40.0])  # member 2 blows up at dt = 1e-2
+    sweep = dict(vary=lambda s: s.forces[0].ks, values=ks)
+    kept = pj.ensemble(scene, state0, 1.0, 1e-2, throw=False, **sweep)
+    idx, mine = pj.distributed.local_members(kept)
+    whole = pj.distributed.gather(kept)
+    here = pj.ensemble(
+        scene, state0, 1.0, 1e-2, throw=False, devices=jax.local_devices()[:1], **sweep
+    )
+    try:
+        pj.ensemble(scene, state0, 1.0, 1e-2, **sweep)
+        error = None
+    except pj.SimulationError as e:
+        error = str(e)
+    json.dump({
+        "devices": len(jax.devices()),
+        "local": len(jax.local_devices()),
+        "sharded": len(kept.q.sharding.device_set),
+        "dtype": str(whole.q.dtype),
+        "codes": whole.status.code.tolist(),
+        "equal": bool(np.array_equal(whole.q, np.asarray(here.q), equal_nan=True)),
+        "indices": idx.tolist(),
+        "mine": bool(np.array_equal(mine.q, whole.q[idx], equal_nan=True)),
+        "error": error,
+    }, open(f"out-{k}.json", "w"))
+    """
+)
+
+
+def test_a_blow_up_raises_the_same_error_in_every_process(tmp_path):
+    import json
+
+    (tmp_path / "blowup.py").write_text(BLOWUP)
+    command = [
+        sys.executable, "-m", "particlejax.distributed", "--processes", "2",
+        "--devices-per-process", "2", "--timeout", str(LIMIT - 10),
+        "--", sys.executable, "blowup.py",
+    ]  # fmt: skip
+    code, out = run(command, tmp_path)
+    assert code == 0, out[-3000:]
+    results = [json.loads((tmp_path / f"out-{k}.json").read_text()) for k in (0, 1)]
+    for r in results:
+        assert (r["devices"], r["local"], r["sharded"]) == (4, 2, 4)
+        assert r["dtype"] == "float32"
+        assert r["codes"][2] != 0 and r["codes"][:2] + r["codes"][3:] == [0, 0, 0]
+        assert r["equal"] and r["mine"]
+        assert "1 of 4 rollouts failed; the first, member 2, at t = " in r["error"]
+    assert results[0]["error"] == results[1]["error"]
+    assert [r["indices"] for r in results] == [[0, 1], [2, 3]]
+
+
+# ----------------------------------------------------------------------------------
+# The launcher, without JAX.
+
+
+def test_environment_is_loopback_and_sets_the_device_count(monkeypatch):
+    monkeypatch.setenv(
+        "XLA_FLAGS", "--xla_foo=1 --xla_force_host_platform_device_count=8"
+    )
+    env = distributed.environment(1, 3, 12345, devices=2)
+    assert env["JAX_COORDINATOR_ADDRESS"] == "127.0.0.1:12345"
+    assert env["JAX_COORDINATOR_BIND_ADDRESS"] == "127.0.0.1:12345"
+    assert (env["PARTICLEJAX_NUM_PROCESSES"], env["PARTICLEJAX_PROCESS_ID"]) == (
+        "3",
+        "1",
+    )
+    assert env["XLA_FLAGS"] == "--xla_foo=1 --xla_force_host_platform_device_count=2"
+    assert env["JAX_PLATFORMS"] == "cpu"
+
+
+WAIT_OR_FAIL = (
+    "import os, sys, time\n"
+    "k = int(os.environ['PARTICLEJAX_PROCESS_ID'])\n"
+    "time.sleep(0.5) if k == 1 else time.sleep(60)\n"
+    "sys.exit(3 if k == 1 else 0)\n"
+)
+
+
+def test_a_failed_process_ends_the_others_with_its_status(tmp_path):
+    start = time.monotonic()
+    code = distributed.launch(
+        [sys.executable, "-c", WAIT_OR_FAIL], processes=3, timeout=50
+    )
+    assert code == 3
+    assert time.monotonic() - start < 30  # not the 60 s process 0 would sleep
+    code = distributed.launch(
+        [sys.executable, "-c", "import time; time.sleep(60)"], processes=2, timeout=1
+    )
+    assert code == 124
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["--processes", "0", "--", "true"], "--processes: expected at least 1"),
+        (
+            ["--processes", "2", "--devices-per-process", "0", "--", "true"],
+            "--devices-per-process: expected at least 1",
+        ),
+        (["--processes", "2"], "no command to run"),
+    ],
+)
+def test_launcher_refuses_bad_arguments(argv, message, capsys):
+    with pytest.raises(SystemExit) as exit:
+        distributed.main(argv)
+    assert exit.value.code == 2 and message in capsys.readouterr().err
