@@ -27,6 +27,7 @@ import socket
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -118,6 +119,111 @@ def local_members(tree) -> tuple[np.ndarray, object]:
         return out[indices]
 
     return indices, jax.tree_util.tree_unflatten(treedef, [cut(x) for x in leaves])
+
+
+ENSEMBLE = "ensemble.json"
+ENSEMBLE_FORMAT = "particlejax.ensemble"
+
+
+def _member_name(k: int) -> str:
+    return f"member-{k:06d}.npz"
+
+
+def _writers(x) -> np.ndarray:
+    """For each member of the batch axis of `x`, the lowest process index holding
+    it (so a member held by several processes is written once)."""
+    import jax
+
+    b = x.shape[0]
+    if not isinstance(x, jax.Array):
+        return np.full(b, jax.process_index())
+    writer = np.full(b, np.iinfo(np.int64).max)
+    for device, index in x.sharding.devices_indices_map(x.shape).items():
+        rows = np.arange(b)[index[0]]
+        writer[rows] = np.minimum(writer[rows], device.process_index)
+    return writer
+
+
+def _barrier(name: str) -> None:
+    import jax
+
+    if jax.process_count() > 1:
+        from jax.experimental import multihost_utils
+
+        multihost_utils.sync_global_devices(name)
+
+
+def save_members(directory, trajectory, scene=None) -> None:
+    """Write a batch of rollouts (a `pj.ensemble` result, t (b, T), q and v
+    (b, T, n, d)) to `directory`, each process writing the members it holds,
+    one `pj.save` file each (`member-000000.npz`, ..., atomic), so no process
+    ever holds the whole batch. Call it in every process. Process 0 writes
+    `ensemble.json` (format "particlejax.ensemble", version 1: {"format",
+    "version", "members": b}) once every process has written its files, and
+    removes an earlier one before any is written, so a directory with a manifest
+    is complete. `scene` is stored with member 0. `pj.load(directory)` reads the
+    batch back."""
+    import jax
+
+    from . import io
+
+    directory = Path(directory)
+    lead = jax.process_index() == 0
+    if lead:
+        directory.mkdir(parents=True, exist_ok=True)
+        (directory / ENSEMBLE).unlink(missing_ok=True)
+    _barrier("particlejax.save_members: start")
+    writer = _writers(trajectory.q)
+    indices, mine = local_members(trajectory)
+    s = mine.status
+    for row, k in enumerate(indices):
+        if writer[k] != jax.process_index():
+            continue
+        status = None if s is None else type(s)(s.code[row], s.t[row], s.steps[row])
+        one = type(mine)(mine.t[row], mine.q[row], mine.v[row], status=status)
+        io.save(directory / _member_name(k), one, scene if k == 0 else None)
+    _barrier("particlejax.save_members: written")
+    if lead:
+        meta = {"format": ENSEMBLE_FORMAT, "version": 1, "members": len(writer)}
+        io._write_json(directory / ENSEMBLE, meta)
+    _barrier("particlejax.save_members: done")
+
+
+def load_members(directory):
+    """The batch `save_members` wrote to `directory`, read on this process: a
+    `pj.Trajectory` with t (b, T), q and v (b, T, n, d) and a batched status (when
+    saved). Every member file is read as `pj.load` reads one (trusting nothing);
+    a missing member or members of different shapes raise `pj.FileError`."""
+    import jax
+    import jax.numpy as jnp
+
+    from . import io
+
+    directory = Path(directory)
+    manifest = io._read_json(directory / ENSEMBLE)
+    ok = (
+        isinstance(manifest, dict)
+        and manifest.get("format") == ENSEMBLE_FORMAT
+        and manifest.get("version") == 1
+        and io._is_int(manifest.get("members"))
+        and manifest["members"] >= 0
+    )
+    io._expect(directory / ENSEMBLE, ok, "not a particlejax ensemble manifest")
+    members = []
+    for k in range(manifest["members"]):
+        file = directory / _member_name(k)
+        io._expect(file, file.exists(), f"member {k} is missing")
+        members.append(io.load(file))
+    io._expect(directory, bool(members), "an ensemble of no members")
+    like = members[0]
+    for k, m in enumerate(members):
+        same = (m.q.shape, m.q.dtype, m.status is None) == (
+            like.q.shape,
+            like.q.dtype,
+            like.status is None,
+        )
+        io._expect(directory / _member_name(k), same, "not shaped as member 0")
+    return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *members)
 
 
 def free_port() -> int:

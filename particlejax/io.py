@@ -562,8 +562,10 @@ def _trajectory(arrays) -> Trajectory:
 
 
 def load(path: PathLike) -> Trajectory:
-    """Read a trajectory file written by `save`, or a directory written by
-    `simulate_to_file` (its complete chunks joined into one trajectory).
+    """Read a trajectory file written by `save`, a directory written by
+    `simulate_to_file` (its complete chunks joined into one trajectory), or one
+    written by `pj.distributed.save_members` (its members stacked: a batch, every
+    field with a leading axis b).
 
     Returns a `pj.Trajectory`: t (T,), q and v (T, n, d), and the status if one was
     saved. Raises `pj.FileError` (a ValueError) naming the file and the defect for
@@ -574,6 +576,10 @@ def load(path: PathLike) -> Trajectory:
     directory, or anything but a regular file.
     """
     path = Path(path)
+    if path.is_dir() and (path / "ensemble.json").exists():
+        from .distributed import load_members  # written by pj.distributed.save_members
+
+        return load_members(path)
     if path.is_dir():
         return _load_rollout(path)
     _, arrays = _read_npz(path)

@@ -105,6 +105,9 @@ BLOWUP = textwrap.dedent(
     here = pj.ensemble(
         scene, state0, 1.0, 1e-2, throw=False, devices=jax.local_devices()[:1], **sweep
     )
+    pj.distributed.save_members("members", kept, scene)  # each its own members
+    if k == 0:
+        np.savez("whole.npz", q=whole.q, code=whole.status.code)
     try:
         pj.ensemble(scene, state0, 1.0, 1e-2, **sweep)
         error = None
@@ -145,6 +148,43 @@ def test_a_blow_up_raises_the_same_error_in_every_process(tmp_path):
         assert "1 of 4 rollouts failed; the first, member 2, at t = " in r["error"]
     assert results[0]["error"] == results[1]["error"]
     assert [r["indices"] for r in results] == [[0, 1], [2, 3]]
+
+    # Each process wrote its own members; pj.load gathers the directory.
+    loaded = pj.load(tmp_path / "members")
+    whole = np.load(tmp_path / "whole.npz")
+    np.testing.assert_array_equal(loaded.q, whole["q"])
+    np.testing.assert_array_equal(loaded.status.code, whole["code"])
+    assert loaded.q.shape[0] == 4 and loaded.q.dtype == np.float32
+
+
+def test_saved_members_load_as_the_batch_and_a_missing_one_is_refused(tmp_path):
+    scene, state0 = pj.scenes.spring()
+    ks = np.array([10.0, 20.0, 1e7])
+    batch = pj.ensemble(
+        scene,
+        state0,
+        0.5,
+        1e-2,
+        throw=False,
+        vary=lambda s: s.forces[0].ks,
+        values=ks,
+        save_every=10,
+    )
+    distributed.save_members(tmp_path / "run", batch, scene)
+    loaded = pj.load(tmp_path / "run")
+    for field in ("t", "q", "v"):
+        np.testing.assert_array_equal(getattr(loaded, field), getattr(batch, field))
+    np.testing.assert_array_equal(loaded.status.code, batch.status.code)
+    assert int(loaded.status.code[2]) != 0
+    leaves = pj.io.read_metadata(tmp_path / "run" / "member-000000.npz")["scene"]
+    assert leaves is not None  # the scene is kept once, with member 0
+
+    (tmp_path / "run" / "member-000001.npz").unlink()
+    with pytest.raises(pj.FileError, match="member 1 is missing"):
+        pj.load(tmp_path / "run")
+    (tmp_path / "run" / "ensemble.json").write_text('{"format": "x"}')
+    with pytest.raises(pj.FileError, match="not a particlejax ensemble manifest"):
+        pj.load(tmp_path / "run")
 
 
 # ----------------------------------------------------------------------------------
