@@ -46,13 +46,21 @@ def initialize() -> None:
     """Join this process to the others: `jax.distributed.initialize` with what the
     launcher set (coordinator address, number of processes, this process's index),
     or, without the launcher, with no arguments, so JAX detects a SLURM, Open MPI,
-    Kubernetes or Cloud TPU allocation itself. Call it first, before any other JAX
-    computation. On CPU the processes exchange data with gloo, JAX's default CPU
-    collectives (`jax_cpu_collectives_implementation`), which needs no setting."""
+    Kubernetes or Cloud TPU allocation itself. With neither (`python sweep.py`) it
+    does nothing: the script runs as one process. Call it first, before any other
+    JAX computation. On CPU the processes exchange data with gloo, JAX's default
+    CPU collectives (`jax_cpu_collectives_implementation`), which needs no
+    setting."""
     import jax
 
     if PROCESS_ID not in os.environ:
-        jax.distributed.initialize()
+        try:
+            jax.distributed.initialize()
+        except ValueError as e:
+            # JAX found no cluster and no coordinator: one process. Anything else
+            # (a cluster it found but could not join) is the user's to see.
+            if COORDINATOR in os.environ or "coordinator_address" not in str(e):
+                raise
         return
     jax.distributed.initialize(
         coordinator_address=os.environ[COORDINATOR],

@@ -113,7 +113,20 @@ BLOWUP = textwrap.dedent(
         error = None
     except pj.SimulationError as e:
         error = str(e)
+    six = dict(vary=sweep["vary"], values=jnp.array([1.0, 2, 3, 1e7, 5, 6]))
+    padded = pj.ensemble(scene, state0, 1.0, 1e-2, throw=False, **six)
+    here6 = pj.ensemble(
+        scene, state0, 1.0, 1e-2, throw=False, devices=jax.local_devices()[:1], **six
+    )
+    q6 = pj.distributed.gather(padded).q
+    try:
+        pj.ensemble(scene, state0, 1.0, 1e-2, **six)
+        padded_error = None
+    except pj.SimulationError as e:
+        padded_error = str(e)
     json.dump({
+        "padded": [len(q6), bool(np.array_equal(q6, here6.q, equal_nan=True))],
+        "padded_error": padded_error,
         "devices": len(jax.devices()),
         "local": len(jax.local_devices()),
         "sharded": len(kept.q.sharding.device_set),
@@ -147,6 +160,10 @@ def test_a_blow_up_raises_the_same_error_in_every_process(tmp_path):
         assert r["equal"] and r["mine"]
         assert "1 of 4 rollouts failed; the first, member 2, at t = " in r["error"]
     assert results[0]["error"] == results[1]["error"]
+    # 6 members on 4 devices: padded to 8 for the run, the same values.
+    assert all(r["padded"] == [6, True] for r in results)
+    assert "member 3" in results[0]["padded_error"]
+    assert results[0]["padded_error"] == results[1]["padded_error"]
     assert [r["indices"] for r in results] == [[0, 1], [2, 3]]
 
     # Each process wrote its own members; pj.load gathers the directory.
@@ -225,6 +242,24 @@ def test_a_failed_process_ends_the_others_with_its_status(tmp_path):
         [sys.executable, "-c", "import time; time.sleep(60)"], processes=2, timeout=1
     )
     assert code == 124
+
+
+def test_initialize_without_launcher_or_cluster_is_one_process(tmp_path):
+    code = (
+        "import jax, particlejax as pj\n"
+        "pj.distributed.initialize()\n"
+        "print(jax.process_count(), jax.process_index())\n"
+    )
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("JAX_", "SLURM"))}
+    out = subprocess.run(
+        [sys.executable, "-c", code],
+        env=dict(env, PYTHONPATH=str(ROOT), JAX_PLATFORMS="cpu"),
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.split() == ["1", "0"]
 
 
 @pytest.mark.parametrize(
