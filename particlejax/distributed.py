@@ -6,7 +6,9 @@ Every process runs the same script (JAX's multi-controller model): it calls
 same `pj.ensemble` call; `jax.devices()` then lists every process's devices and
 the batch is sharded over all of them. The trajectory that comes back is one
 global `jax.Array` per field: each process holds only its own members
-(`local_members`), and `gather` fetches the whole batch onto every process.
+(`local_members`), and `gather` fetches the whole batch onto every process;
+`save_members` has each process write its own members to files, and `pj.load`
+of the directory reads the batch back.
 
     python -m particlejax.distributed --processes 2 --devices-per-process 2 \\
         -- python sweep.py
@@ -107,24 +109,29 @@ def local_members(tree) -> tuple[np.ndarray, object]:
         raise ValueError("tree: no batched arrays")
     b = arrays[0].shape[0]
 
-    def rows(x):
-        held = np.zeros(b, bool)
+    def rows(shard):  # the batch rows of one shard, sharded along b only
+        if any(i != slice(None) for i in shard.index[1:]):
+            raise ValueError("tree: a leaf is sharded along more than the batch axis")
+        return np.arange(b)[shard.index[0]]
+
+    def held(x):
+        mask = np.zeros(b, bool)
         for shard in x.addressable_shards:
-            held[shard.index[0] if shard.index else slice(None)] = True
-        return held
+            mask[rows(shard)] = True
+        return mask
 
-    held = rows(arrays[0])
-    indices = np.flatnonzero(held)
+    mask = held(arrays[0])
+    indices = np.flatnonzero(mask)
 
-    def cut(x):
+    def cut(x):  # only this process's rows are allocated
         if not isinstance(x, jax.Array) or x.ndim == 0:
             return x
-        if x.shape[0] != b or not np.array_equal(rows(x), held):
+        if x.shape[0] != b or not np.array_equal(held(x), mask):
             raise ValueError("tree: leaves are not sharded alike over the batch axis")
-        out = np.empty(x.shape, x.dtype)
+        out = np.empty((len(indices), *x.shape[1:]), x.dtype)
         for shard in x.addressable_shards:
-            out[shard.index] = np.asarray(shard.data)
-        return out[indices]
+            out[np.searchsorted(indices, rows(shard))] = np.asarray(shard.data)
+        return out
 
     return indices, jax.tree_util.tree_unflatten(treedef, [cut(x) for x in leaves])
 
