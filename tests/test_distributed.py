@@ -244,6 +244,43 @@ def test_a_failed_process_ends_the_others_with_its_status(tmp_path):
     assert code == 124
 
 
+SLEEP = (
+    "import os, time\n"
+    "open(f'pid-{os.environ[\"PARTICLEJAX_PROCESS_ID\"]}', 'w').write(str(os.getpid()))\n"
+    "time.sleep(60)\n"
+)
+
+
+def test_a_sigterm_to_the_launcher_ends_its_processes(tmp_path):
+    launcher = subprocess.Popen(
+        [sys.executable, "-m", "particlejax.distributed", "--processes", "2", "--",
+         sys.executable, "-c", SLEEP],
+        cwd=tmp_path,
+        env=dict(os.environ, PYTHONPATH=str(ROOT)),
+        start_new_session=True,
+    )  # fmt: skip
+    try:
+        files = [tmp_path / f"pid-{k}" for k in (0, 1)]
+        deadline = time.monotonic() + 30
+        while not all(f.exists() and f.read_text() for f in files):
+            assert time.monotonic() < deadline, "the processes did not start"
+            time.sleep(0.1)
+        pids = [int(f.read_text()) for f in files]
+        launcher.send_signal(signal.SIGTERM)
+        assert launcher.wait(timeout=20) == 128 + signal.SIGTERM
+        for pid in pids:
+            with pytest.raises(ProcessLookupError):
+                os.kill(pid, 0)  # gone (reaped by the launcher)
+    finally:
+        if launcher.poll() is None:
+            os.killpg(launcher.pid, signal.SIGKILL)
+        for f in tmp_path.glob("pid-*"):  # survivors of a failed test
+            try:
+                os.killpg(int(f.read_text()), signal.SIGKILL)
+            except (ProcessLookupError, ValueError):
+                pass
+
+
 def test_initialize_without_launcher_or_cluster_is_one_process(tmp_path):
     code = (
         "import jax, particlejax as pj\n"
