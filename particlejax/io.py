@@ -575,10 +575,10 @@ def load(path: PathLike) -> Trajectory:
     manifest's (another rollout, out of order, missing), a path outside the
     directory, or anything but a regular file.
     """
-    path = Path(path)
-    if path.is_dir() and (path / "ensemble.json").exists():
-        from .distributed import load_members  # written by pj.distributed.save_members
+    from .distributed import ENSEMBLE, load_members  # save_members' directories
 
+    path = Path(path)
+    if path.is_dir() and (path / ENSEMBLE).exists():
         return load_members(path)
     if path.is_dir():
         return _load_rollout(path)
