@@ -132,3 +132,21 @@ def main(argv=None) -> int:
 
 if __name__ == "__main__":
     raise SystemExit(main())
+
+
+def test_readme_gradient_example_agrees_with_central_differences(capsys):
+    import jax.numpy as jnp
+    import numpy as np
+
+    import particlejax as pj
+
+    ns = run_here(FIT_PRELUDE + block("### Gradients through a rollout"))
+    out = capsys.readouterr().out.split("\n")
+    h = 1e-6
+    fd = (float(ns["tip"](1.0 + h)) - float(ns["tip"](1.0 - h))) / (2 * h)
+    assert abs(float(out[0]) - fd) <= 1e-6 * abs(fd), (out[0], fd)
+    g = jnp.asarray(ns["scene"].forces[0].g)
+    moved = lambda gy: ns["reach"]((pj.Gravity(g.at[1].set(gy)),))
+    fd_y = (float(moved(g[1] + h)) - float(moved(g[1] - h))) / (2 * h)
+    printed = np.array(out[1].strip("[]").split(), dtype=float)
+    assert abs(printed[1] - fd_y) <= 1e-6 * abs(fd_y), (out[1], fd_y)
