@@ -30,8 +30,16 @@ def _kind(name: str, x) -> np.dtype:
     return dtype
 
 
-def as_float(name: str, x, *, ndim: int | tuple[int, ...] | None = None, finite=True):
-    """`x` as a float array (default float dtype), checked for rank and finiteness."""
+def as_float(
+    name: str,
+    x,
+    *,
+    ndim: int | tuple[int, ...] | None = None,
+    finite=True,
+    shape: str | None = None,
+):
+    """`x` as a float array (default float dtype), checked for rank and finiteness.
+    shape: the expected shape in words, for the message (e.g. "(n, d)")."""
     if isinstance(x, (str, bytes)) or x is None:
         raise TypeError(f"{name}: expected an array of numbers, got {x!r}")
     dtype = _kind(name, x)
@@ -39,7 +47,7 @@ def as_float(name: str, x, *, ndim: int | tuple[int, ...] | None = None, finite=
         raise TypeError(f"{name}: expected real numbers, got dtype {dtype}")
     float_dtype = dtype if dtype.kind == "f" else jnp.result_type(float)
     arr = _concrete_array(x, float_dtype)
-    _check_ndim(name, arr, ndim)
+    _check_ndim(name, arr, ndim, shape)
     a = values(arr)
     if finite and a is not None and not np.all(np.isfinite(a)):
         raise ValueError(f"{name}: must be finite, got {a}")
@@ -66,6 +74,11 @@ def as_index(name: str, x, *, ndim: int | tuple[int, ...] = 1):
                 f"{name}: particle index {raw.max()} is out of range (int32)"
             )
     arr = _concrete_array(x, jnp.int32)
+    if arr.ndim == 0 and ndim == 1:
+        raise ValueError(
+            f"{name}: expected a 1-D array of particle indices, got the single "
+            f"index {x!r}; write [{x!r}]"
+        )
     _check_ndim(name, arr, ndim)
     return arr
 
@@ -87,7 +100,8 @@ def check_range(name: str, index, n: int) -> None:
     if a is not None and a.size and a.max() >= n:
         raise ValueError(
             f"{name}: particle index {a.max()} out of range for a scene "
-            f"of {n} particles (valid: 0..{n - 1})"
+            f"of {n} particles (valid: 0..{n - 1}); if the index is right, the "
+            f"scene's mass has too few entries ({n})"
         )
 
 
@@ -128,12 +142,11 @@ def per_element(name: str, x, shape: tuple[int, ...], what: str, *, positive=Fal
     return x
 
 
-def _check_ndim(name, arr, ndim):
+def _check_ndim(name, arr, ndim, shape=None):
     if ndim is None:
         return
     allowed = (ndim,) if isinstance(ndim, int) else ndim
     if arr.ndim not in allowed:
         want = " or ".join(str(a) for a in allowed)
-        raise ValueError(
-            f"{name}: expected {want} dimension(s), got shape {tuple(arr.shape)}"
-        )
+        what = f"shape {shape}" if shape else f"{want} dimension(s)"
+        raise ValueError(f"{name}: expected {what}, got shape {tuple(arr.shape)}")

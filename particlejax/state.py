@@ -25,11 +25,12 @@ class State(eqx.Module):
     def __init__(self, q, v=None):
         # Finiteness is `simulate`'s to check: a State also carries a blown-up
         # result back to the caller.
-        q = as_float("q", q, ndim=(2, 3), finite=False)
+        shape = "(n, d) with d = 2 or 3 (or (b, n, d) for a batch)"
+        q = as_float("q", q, ndim=(2, 3), finite=False, shape=shape)
         v = (
             jnp.zeros_like(q)
             if v is None
-            else as_float("v", v, ndim=(2, 3), finite=False)
+            else as_float("v", v, ndim=(2, 3), finite=False, shape=shape)
         )
         if q.shape != v.shape:
             raise ValueError(

@@ -49,8 +49,9 @@ def execute(path, size: str, cwd) -> nbformat.NotebookNode:
     """Run a notebook top to bottom in a fresh kernel at `size` ("small" or
     "full"); raises CellExecutionError naming the cell on any error."""
     nb = nbformat.read(path, as_version=4)
-    env = dict(os.environ, MPLBACKEND="Agg")
+    env = dict(os.environ)
     env.pop("PARTICLEJAX_SMALL", None)
+    env.pop("MPLBACKEND", None)  # the kernel's inline backend: figures as outputs
     if size == "small":
         env["PARTICLEJAX_SMALL"] = "1"
     client = nbclient.NotebookClient(

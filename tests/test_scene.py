@@ -88,3 +88,26 @@ def test_the_old_solver_keyword_still_works_with_a_deprecation_warning():
     assert isinstance(scene.multipliers, pj.CG)
     with pytest.raises(TypeError, match="multipliers= only"):
         pj.Scene(jnp.ones(2), multipliers=pj.Dense(), solver=pj.CG())
+
+
+@pytest.mark.parametrize(
+    "make, words",
+    [
+        (
+            lambda: pj.State(jnp.zeros(12)),
+            r"q: expected shape \(n, d\) with d = 2 or 3",
+        ),
+        (lambda: pj.Pin(0, [0.0, 0.0]), r"Pin\.i: .*single index 0; write \[0\]"),
+        (
+            lambda: pj.Scene(
+                jnp.ones(3), constraints=[pj.Rod([0, 1, 2], [1, 2, 3], 1.0)]
+            ),
+            r"Rod\.j: particle index 3 .* the scene's mass has too few entries",
+        ),
+    ],
+)
+def test_messages_say_what_to_write(make, words):
+    """Issue 11: messages that could say more (the shape in words, the fix for a
+    single index, the mass as the other suspect of an index out of range)."""
+    with pytest.raises(ValueError, match=words):
+        make()
