@@ -212,21 +212,53 @@ def _assert_refused(excinfo, ctor, arg):
 
 
 def _in_a_scene(block):
-    """Put a block into a 3-particle scene and check it against d = 2."""
+    """Put a block into a 3-particle scene and check it against d = 2.
+
+    A force or constraint joins the scene as one; Baumgarte feedback joins as the
+    feedback of a scene with one rod.
+    """
     if isinstance(block, pj.Force):
         scene = pj.Scene(jnp.ones(N), forces=[block])
+    elif isinstance(block, pj.Baumgarte):
+        scene = pj.Scene(jnp.ones(N), constraints=[ROD], feedback=block)
     else:
         scene = pj.Scene(jnp.ones(N), constraints=[block])
     scene.check(D)
     return scene
 
 
+ROD = pj.Rod([0], [1], 1.0)
+# A generic state: off every baseline's manifold (C != 0) and moving (Cdot != 0).
+Q0 = jnp.array([[0.5, 0.2], [1.3, -0.5], [-0.7, 0.9]])
+V0 = jnp.array([[0.1, -0.3], [0.4, 0.2], [-0.2, 0.5]])
+
+
 @pytest.mark.parametrize("ctor", list(BLOCKS), ids=lambda c: c.__name__)
 def test_baselines_are_legal(ctor):
-    """The baselines pass, so each refusal below is the bad argument's doing."""
+    """The baselines pass and behave, so each refusal below is the bad argument's
+    doing: a force's acceleration is W Q; a constraint's (or the feedback's)
+    acceleration a satisfies the multiplier system's rows, J a + Jdot v =
+    -ks C - kd Cdot, with the scene's gains."""
     block = ctor(**BLOCKS[ctor][0])
-    if not isinstance(block, pj.Baumgarte):
-        _in_a_scene(block)
+    scene = _in_a_scene(block)
+    a = pj.acceleration(scene, 0.0, pj.State(Q0, V0))
+    assert a.shape == (N, D) and bool(jnp.all(jnp.isfinite(a)))
+    if isinstance(block, pj.Force):
+        Q = block.force(0.0, Q0, V0, scene.mass)
+        assert Q.shape == (N, D) and bool(jnp.any(Q != 0))
+        np.testing.assert_allclose(a, Q / scene.mass[:, None], rtol=1e-12)
+        return
+    if isinstance(block, pj.Baumgarte):
+        assert scene.feedback is block
+    else:
+        r = block.residual(Q0)
+        assert r.shape == (block.size(N, D),) and bool(jnp.all(jnp.isfinite(r)))
+    jac = pj.multipliers.linearize(scene.constraints, Q0, V0)
+    assert bool(jnp.all(jac.C != 0)), "the state must be off the manifold"
+    fb = scene.feedback
+    np.testing.assert_allclose(
+        jac.mv(a) + jac.jdotv, -fb.ks * jac.C - fb.kd * jac.Cdot, rtol=1e-9, atol=1e-9
+    )
 
 
 @pytest.mark.parametrize("ctor, base, arg, value", list(_cases(BLOCKS)))
@@ -263,7 +295,8 @@ def test_cg_refuses_bad_settings(arg, value):
     [("rtol", "x"), ("atol", [1e-3, 1e-3]), ("max_steps", True)],
     ids=["rtol=str", "atol=vector", "max_steps=True"],
 )
-def test_cg_refuses_bad_settings_known_gaps(arg, value):
+def test_cg_refuses_wrongly_typed_settings(arg, value):
+    """Regression: a string, a vector tolerance or a bool step limit is refused."""
     with pytest.raises(Exception) as excinfo:  # noqa: PT011
         pj.CG(**{arg: value})
     _assert_refused(excinfo, pj.CG, arg)
@@ -419,7 +452,9 @@ def test_simulate_refuses_bad_arguments(name, value):
         "manifold_tol=str",
     ],
 )
-def test_simulate_refuses_bad_arguments_known_gaps(name, value):
+def test_simulate_refuses_bad_solver_controller_and_limits(name, value):
+    """Regression: a multiplier solver or a string as the ODE solver, a string
+    controller, a non-positive or string max_steps, a string manifold_tol."""
     with pytest.raises(Exception) as excinfo:  # noqa: PT011
         _sim(**{name: value})
     e = excinfo.value
