@@ -130,28 +130,138 @@ def test_scale_dispatches(monkeypatch):
     assert seen == [["--sizes", "8"]]
 
 
-def test_scale_missing_is_a_clear_message(monkeypatch, capsys):
-    # None in sys.modules makes the import fail, as if scale.py were absent.
-    monkeypatch.setitem(sys.modules, "particlejax.bench.scale", None)
-    assert main(["--scale"]) == 2
-    assert "scale.py" in capsys.readouterr().err
+def _drawn(ax):
+    """{label: (x, y)} of the lines an Axes holds, as float arrays."""
+    return {
+        line.get_label(): (
+            np.asarray(line.get_xdata(), float),
+            np.asarray(line.get_ydata(), float),
+        )
+        for line in ax.lines
+    }
 
 
-def test_charts_draw_every_section():
+def _assert_line(lines, label, x, y):
+    assert label in lines, f"{label!r} not drawn; drawn: {sorted(lines)}"
+    np.testing.assert_array_equal(lines[label][0], x)
+    np.testing.assert_array_equal(lines[label][1], y)
+
+
+def test_work_precision_charts_draw_the_records():
+    from particlejax.bench import charts
+
+    def rec(method, wall, evals, error, ok=True, problem="pendulum"):
+        return {
+            "problem": problem,
+            "method": method,
+            "wall_per_sim_s": wall,
+            "evaluations": evals,
+            "error": error,
+            "ok": ok,
+        }
+
+    records = [
+        rec("RK4", 0.2, 400, 1e-6),
+        rec("RK4", 0.1, 200, 1e-4),  # drawn sorted by cost
+        rec("RK4", 0.05, 100, 2.0),  # error above 1: left off
+        rec("Euler", 0.3, 300, 1e-2),
+        rec("Euler", 0.01, 10, 1e-1, ok=False),  # blew up: left off
+        rec("Euler", 0.02, 20, 1e-3, problem="chain"),  # another problem
+    ]
+    ax = charts.work_precision(records, "pendulum").axes[0]
+    lines = _drawn(ax)
+    _assert_line(lines, "RK4", [0.1, 0.2], [1e-4, 1e-6])
+    _assert_line(lines, "Euler", [0.3], [1e-2])
+    wall, work = charts.work_precision_pair(records, "pendulum").axes
+    _assert_line(_drawn(wall), "RK4", [0.1, 0.2], [1e-4, 1e-6])
+    _assert_line(_drawn(work), "RK4", [200, 400], [1e-4, 1e-6])
+    _assert_line(_drawn(work), "Euler", [300], [1e-2])
+
+
+def test_stability_charts_draw_theory_and_measurements():
     from particlejax.bench import charts
 
     theory = stability.theory(["Euler", "RK4", "SemiImplicitEuler"])
-    fig = charts.amplification(theory)
-    assert len(fig.axes) == 1
+    lines = _drawn(charts.amplification(theory).axes[0])
+    for name in ("Euler", "RK4", "SemiImplicitEuler"):
+        _assert_line(lines, name, theory["x"], theory["amplification"][name])
+
     rows = [
-        {
-            "method": "RK4",
-            "ks": k,
-            "w": math.sqrt(k),
-            "predicted_w_dt": 2.83,
-            "measured_w_dt": 2.83,
-            "measured_dt": 2.83 / math.sqrt(k),
+        {"method": "RK4", "w": w, "predicted_w_dt": 2.83, "measured_dt": dt}
+        for w, dt in ((1.0, 2.8), (10.0, 0.27))
+    ] + [{"method": "Euler", "w": 1.0, "predicted_w_dt": 0.0, "measured_dt": None}]
+    ax = charts.spring_stability(rows).axes[0]
+    lines = _drawn(ax)
+    _assert_line(lines, "RK4 (theory w dt = 2.83)", [1.0, 10.0], [2.8, 0.27])
+    _assert_line(lines, "Euler (theory w dt = 0), not measured", [], [])
+    # The theory line dt = x / w, over w from half the least to twice the most.
+    theory_line = ax.lines[0]
+    np.testing.assert_array_equal(theory_line.get_xdata(), [0.5, 20.0])
+    np.testing.assert_allclose(theory_line.get_ydata(), [2.83 / 0.5, 2.83 / 20.0])
+
+
+def test_springs_vs_rods_chart_draws_the_rows():
+    from particlejax.bench import charts
+
+    cost = {"evaluations": 4000, "wall_s": 0.5}
+    data = {
+        "links": 4,
+        "target_error": 1e-3,
+        "rows": [
+            {
+                "ks": None,
+                "rk4_largest_stable_dt": 0.05,
+                "theory_dt": None,
+                "cost": cost,
+            },
+            {"ks": 1e2, "rk4_largest_stable_dt": 0.02, "theory_dt": 0.03, "cost": cost},
+            {
+                "ks": 1e4,
+                "rk4_largest_stable_dt": 0.002,
+                "theory_dt": 0.003,
+                "cost": None,
+            },
+        ],
+    }
+    stable, evals, wall = charts.springs_vs_rods(data).axes
+    lines = _drawn(stable)
+    _assert_line(lines, "springs", [1e2, 1e4], [0.02, 0.002])
+    _assert_line(lines, "2 sqrt 2 / w_max", [1e2, 1e4], [0.03, 0.003])
+    np.testing.assert_array_equal(lines["rods (pj.Rod)"][1], [0.05, 0.05])
+    for ax, key in ((evals, "evaluations"), (wall, "wall_s")):
+        lines = _drawn(ax)
+        _assert_line(lines, "springs", [1e2], [cost[key]])  # uncosted row left off
+        np.testing.assert_array_equal(lines["rods (pj.Rod)"][1], [cost[key]] * 2)
+
+
+def test_drift_chart_draws_each_run_in_its_panel():
+    from particlejax.bench import charts
+
+    def run(dt, ks, kd, violation, ok=True):
+        return {
+            "dt": dt,
+            "ks": ks,
+            "kd": kd,
+            "t": [0.0, 1.0, 2.0],
+            "ok": ok,
+            "violation": violation,
         }
-        for k in (1.0, 100.0)
-    ]
-    assert charts.spring_stability(rows).axes
+
+    study = {
+        "dts": [1e-3, 1e-2],
+        "links": 8,
+        "solver": "RK4",
+        "default": {"ks": 100.0, "kd": 20.0},
+        "rows": [
+            run(1e-3, 100.0, 20.0, [0.0, 1e-8, 2e-8]),  # the zero is left off
+            run(1e-3, 0.0, 0.0, [1e-9, 1e-6, 1e-3]),
+            run(1e-2, 0.0, 0.0, [1e-7, 1e-4, 1e-1], ok=False),
+        ],
+    }
+    fine, coarse = charts.drift(study).axes
+    lines = _drawn(fine)
+    _assert_line(lines, "ks=100, kd=20 (default)", [1.0, 2.0], [1e-8, 2e-8])
+    _assert_line(lines, "ks=0, kd=0", [0.0, 1.0, 2.0], [1e-9, 1e-6, 1e-3])
+    lines = _drawn(coarse)
+    assert len(lines) == 1
+    _assert_line(lines, "ks=0, kd=0 (blew up)", [0.0, 1.0, 2.0], [1e-7, 1e-4, 1e-1])

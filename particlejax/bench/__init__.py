@@ -92,17 +92,8 @@ def _flat(v):
 
 
 def _scale(argv):
-    try:
-        from . import scale
-    except ImportError as e:
-        if e.name not in (None, __name__ + ".scale"):
-            raise  # scale.py is there but something it imports is not: say so
-        print(
-            "particlejax.bench: --scale needs particlejax/bench/scale.py, which is not "
-            "in this checkout yet",
-            file=sys.stderr,
-        )
-        return 2
+    from . import scale
+
     return scale.main(argv)
 
 
