@@ -51,14 +51,23 @@ def eqx_replace_solver(scene, solver):
 
 
 def test_constraint_force_keeps_acceleration_on_the_manifold():
-    # With C = 0 and J v = 0, J a + Jdot v = 0 exactly when feedback is off.
+    # The scene has the default Baumgarte feedback, so the multiplier system asks
+    # for J a + Jdot v = -ks C - kd Cdot. On the manifold (C = 0, Cdot = J v = 0
+    # after pj.project) the feedback terms vanish and J a + Jdot v = 0.
     scene, q = cloth(3, 4, pj.Dense())
     rng = np.random.default_rng(2)
     q = q + 0.02 * jnp.asarray(rng.normal(size=q.shape))
     state = pj.project(scene, pj.State(q, jnp.asarray(rng.normal(size=q.shape))))
     a = pj.acceleration(scene, 0.0, state)
     jac = pj.multipliers.linearize(scene.constraints, state.q, state.v)
-    np.testing.assert_allclose(jac.mv(a) + jac.jdotv, 0.0, atol=1e-9)
+    fb = scene.feedback
+    assert float(fb.ks) > 0 and float(fb.kd) > 0  # feedback is on
+    np.testing.assert_allclose(jac.C, 0.0, atol=1e-10)
+    np.testing.assert_allclose(jac.Cdot, 0.0, atol=1e-10)
+    np.testing.assert_allclose(
+        jac.mv(a) + jac.jdotv, -fb.ks * jac.C - fb.kd * jac.Cdot, atol=1e-9
+    )
+    np.testing.assert_allclose(jac.mv(a) + jac.jdotv, 0.0, atol=1e-6)
 
 
 @pytest.mark.parametrize("solver", solver_matrix())
@@ -130,14 +139,56 @@ def test_taut_row_under_transverse_load_gives_least_squares_accelerations(solver
     )
 
 
-def test_cg_reports_iterations():
-    scene, q = cloth(4, 4, pj.CG())
+@pytest.mark.parametrize(
+    "sparse, distinct", [(True, 1), (False, 3)], ids=["sparse", "matrix-free"]
+)
+def test_cg_reports_iterations(sparse, distinct):
+    """Info counts the iterations of CG's two solves (the answer and one
+    refinement). Reference: in exact arithmetic preconditioned CG ends within as
+    many iterations as the preconditioned A has distinct eigenvalues, and lineax
+    takes one more to see the step vanish, so at most 2 (distinct + 1) in all. On
+    a 3-rod rope (well conditioned, so round-off does not stretch it) A is 3 x 3:
+    3 distinct eigenvalues under Jacobi, 1 under the sparse path's tridiagonal
+    preconditioner, which is exact for a rope."""
+    q = jnp.array([[0.0, 0.0], [1.0, 0.3], [1.6, 1.1], [2.5, 0.9]])
+    rope = pj.Rod([0, 1, 2], [1, 2, 3], jnp.linalg.norm(q[1:] - q[:-1], axis=1))
+    scene = pj.Scene(
+        jnp.array([1.0, 2.0, 3.0, 4.0]),
+        [pj.Gravity([0.0, -9.81])],
+        [rope],
+        multipliers=pj.CG(sparse=sparse),
+    )
+    v = jnp.asarray(np.random.default_rng(3).normal(size=q.shape))
+    state = pj.project(scene, pj.State(q, v))
+    info = pj.solve_info(scene, 0.0, state)
+    assert bool(info.converged)
+    assert 2 <= int(info.iterations) <= 2 * (distinct + 1)
+    np.testing.assert_allclose(
+        pj.acceleration(scene, 0.0, state),
+        pj.acceleration(eqx_replace_solver(scene, pj.Dense()), 0.0, state),
+        rtol=1e-9,
+        atol=1e-9,
+    )
+
+
+@pytest.mark.parametrize("sparse", [True, False], ids=["sparse", "matrix-free"])
+def test_cg_reports_a_capped_solve_as_not_converged(sparse):
+    """On a 4 x 4 cloth CG converges to the Dense answer; capped at one iteration
+    per solve it reports at most 2 iterations and not converged."""
+    scene, q = cloth(4, 4, pj.CG(sparse=sparse))
     rng = np.random.default_rng(3)
     q = q + 0.01 * jnp.asarray(rng.normal(size=q.shape))
     state = pj.project(scene, pj.State(q))
-    info = pj.solve_info(scene, 0.0, state)
-    assert bool(info.converged)
-    assert 1 <= int(info.iterations) <= 2 * 10 * 28
+    assert bool(pj.solve_info(scene, 0.0, state).converged)
+    np.testing.assert_allclose(
+        pj.acceleration(scene, 0.0, state),
+        pj.acceleration(eqx_replace_solver(scene, pj.Dense()), 0.0, state),
+        atol=1e-8,
+    )
+    capped = eqx_replace_solver(scene, pj.CG(sparse=sparse, max_steps=1))
+    info = pj.solve_info(capped, 0.0, state)
+    assert not bool(info.converged)
+    assert int(info.iterations) <= 2
 
 
 def test_no_constraints_means_no_solve():
