@@ -42,8 +42,7 @@ def _batch_size(states: State, values) -> int:
 @eqx.filter_jit
 def _batched(scene, states, values, vary, batched_states, t1, dt, options):
     """The vmapped rollouts, compiled once per scene structure, batch shape, t1, dt
-    and options (a closure made per call would compile on every call: 1 s each for
-    1024 8-link chains)."""
+    and options (a closure made per call would compile on every call)."""
 
     def one(state, value):
         member = scene if vary is None else eqx.tree_at(vary, scene, value)

@@ -51,8 +51,8 @@ class RK4(diffrax.AbstractSolver):
 
     The four stages are written out (the Butcher tableau is `RK4.tableau`): diffrax's
     generic Runge-Kutta runs its stages in an inner loop, which costs more than the
-    vector field of a small scene (8-link chain in pj.simulate: 10.5 against 5.6 us
-    per step).
+    vector field of a small scene (figures in README, "Performance"; measured by
+    `python -m particlejax.bench --only perf`).
     It has no embedded error estimate, so it does not drive an adaptive step-size
     controller. Dense output is third-order Hermite.
     """
@@ -180,10 +180,11 @@ def _step_to_times(controller: diffrax.StepTo, t0: float, t1: float) -> np.ndarr
 
 
 # A start state's violation, relative to its scale, accepted by default: what a
-# coarse fixed step leaves behind (an 8-link chain after 10 s of RK4 at dt = 1e-2:
-# |C| ~ 1e-5, |J v| ~ 2e-4 of the speed), which the Baumgarte feedback pulls back,
-# so a run continues from its own last state; a state really off (a rod a percent
-# too long, a velocity along a rod) is refused.
+# coarse fixed step leaves behind (an 8-link chain after 10 s of RK4 at dt = 1e-2
+# continues: tests/test_integrate.py, test_a_run_continues_from_its_own_last_state),
+# which the Baumgarte feedback pulls back, so a run continues from its own last
+# state; a state really off (a rod a percent too long, a velocity along a rod) is
+# refused.
 MANIFOLD_RTOL = 1e-3
 
 

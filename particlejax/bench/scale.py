@@ -144,9 +144,9 @@ def chains(jax, pj, quick, repeats, log):
         row = {"system": "chain", "N": n, "steps": steps}
         for name, solver in solvers.items():
             if (name == "Dense" and n > 128) or (name == "CG" and n > 1024):
-                # Dense assembles (m, m) (seconds per step at 1024 links); CG on a
-                # chain is 2.7x the tridiagonal solve at 1024 links (4 iterations,
-                # each a gather plus the same tridiagonal solve): skipped beyond.
+                # Dense assembles (m, m), m^3 to factor; CG on a chain costs a few
+                # tridiagonal solves (each iteration a gather plus the same
+                # tridiagonal solve; figures in README, "Scale"): skipped beyond.
                 row[name] = None
                 continue
             import equinox as eqx
@@ -202,12 +202,13 @@ def cloths(jax, pj, quick, repeats, log, sizes=None):
             if (name == "Dense" and size > 10) or (
                 name == "CG_matrix_free" and size > 32
             ):
-                row[name] = None  # (m, m) with m ~ 2 size^2; hours at 100 x 100
+                row[name] = None  # (m, m) with m ~ 2 size^2, m^3 to factor
                 continue
             scene, state0 = pj.scenes.cloth(size, size, multipliers=solver)
             # Timed from a swinging state: at rest CG needs a fraction of the
-            # iterations (32x32: 8 against 75 at t = 0.5 s). The 100x100 cloth
-            # blows up at t = 0.078 s at this dt, so it starts from t = 0.05 s.
+            # iterations (the counts, at rest and swinging, in README, "Scale").
+            # The 100x100 cloth blows up soon after t = 0.05 s at this dt (README,
+            # "Scale"), so it starts from t = 0.05 s.
             row["from_t"] = warm = 0.5 if size <= 32 else 0.05
             if not quick:
                 state0 = pj.simulate(

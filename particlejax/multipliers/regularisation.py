@@ -27,8 +27,8 @@ from .jacobian import Jacobian
 
 # One step. More would shrink the bias in nearly singular modes ((eps/lambda)^(k+1))
 # but grow the null-space part of lam of a singular, inconsistent system (k b / eps),
-# whose rounding then drives a kicked taut row of rods unstable (measured: k = 2 or
-# 3 blow up at t = 0.68 where k = 1 runs; tests/test_degenerate.py).
+# whose rounding then drives a kicked taut row of rods unstable (k = 2 or 3 blow up
+# where k = 1 runs: the kicked taut row of tests/test_degenerate.py).
 REFINEMENTS = 1
 
 
