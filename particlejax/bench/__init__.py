@@ -16,8 +16,8 @@ Sections (all by default):
                `python -m particlejax.bench.large_steps` with its own options)
 
 Writes DIR/results.json (everything), one CSV a table, and PNG charts
-(`particlejax.charts`). Runs in float64. --quick is a subset for a smoke run
-(under 3 minutes on 2 cores); the full run is what the README's figures come from.
+(`particlejax.bench.charts`). Runs in float64. --quick is a subset for a smoke
+run; the full run is what the README's figures come from.
 """
 
 from __future__ import annotations
