@@ -16,8 +16,8 @@ Sections (all by default):
                `python -m particlejax.bench.large_steps` with its own options)
 
 Writes DIR/results.json (everything), one CSV a table, and PNG charts
-(`particlejax.charts`). Runs in float64. --quick is a subset for a smoke run
-(under 3 minutes on 2 cores); the full run is what the README's figures come from.
+(`particlejax.bench.charts`). Runs in float64. --quick is a subset for a smoke
+run; the full run is what the README's figures come from.
 """
 
 from __future__ import annotations
@@ -92,17 +92,8 @@ def _flat(v):
 
 
 def _scale(argv):
-    try:
-        from . import scale
-    except ImportError as e:
-        if e.name not in (None, __name__ + ".scale"):
-            raise  # scale.py is there but something it imports is not: say so
-        print(
-            "particlejax.bench: --scale needs particlejax/bench/scale.py, which is not "
-            "in this checkout yet",
-            file=sys.stderr,
-        )
-        return 2
+    from . import scale
+
     return scale.main(argv)
 
 
