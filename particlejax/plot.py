@@ -56,7 +56,7 @@ def _pyplot():
     return plt
 
 
-def project(q, view=None) -> np.ndarray:
+def to_screen(q, view=None) -> np.ndarray:
     """Screen coordinates of points q, shape (..., d) -> (..., 2).
 
     d = 2: q itself. d = 3: an orthographic view from `view` = (azimuth,
@@ -72,6 +72,20 @@ def project(q, view=None) -> np.ndarray:
     depth = -x * np.sin(az) + z * np.cos(az)
     up = y * np.cos(el) + depth * np.sin(el)
     return np.stack([across, up], axis=-1)
+
+
+def project(q, view=None) -> np.ndarray:
+    """Deprecated: the old name of `to_screen` (it collided with `pj.project`, the
+    projection onto the constraint manifold)."""
+    import warnings
+
+    warnings.warn(
+        "pj.plot.project is deprecated: use pj.plot.to_screen (pj.project is the "
+        "projection onto the constraint manifold)",
+        DeprecationWarning,
+        stacklevel=2,
+    )
+    return to_screen(q, view)
 
 
 def _zigzag(a, b, turns: int = 6, width: float = 0.06):
@@ -101,7 +115,7 @@ def _limits(scene: Scene, points: np.ndarray, view):
     pts = [points.reshape(-1, 2)]
     for c in scene.constraints:
         if isinstance(c, Pin):
-            pts.append(project(c.at, view))
+            pts.append(to_screen(c.at, view))
         elif isinstance(c, OnCircle) and c.center.shape[-1] == 2:
             center, r = np.asarray(c.center), np.asarray(c.radius)[:, None]
             pts += [center - r, center + r]
@@ -144,7 +158,7 @@ class _Painter:
             elif isinstance(c, OnSurface) and d == 2:
                 self._contour(c.phi, limits)
             elif isinstance(c, Pin):
-                at = project(c.at, view)
+                at = to_screen(c.at, view)
                 ax.scatter(*at.T, s=110, marker="^", c="#666666", zorder=0.5)
         for h in _floors(scene):
             ax.axhspan(y0, h, color="#e2e2e2", zorder=-1)
@@ -189,7 +203,7 @@ class _Painter:
     def update(self, q, t=None, history=None):
         """Move every artist to positions q, shape (n, d); history: earlier
         positions for the trails, shape (k, n, d)."""
-        p = project(q, self.view)
+        p = to_screen(q, self.view)
         segments = [np.stack([p[r.i], p[r.j]], axis=1) for r in self.rods]
         self.rod_lines.set_segments(
             np.concatenate(segments) if segments else np.zeros((0, 2, 2))
@@ -207,7 +221,7 @@ class _Painter:
             p[self.fixed] if self.fixed.any() else np.zeros((0, 2))
         )
         if history is not None and len(history) > 1:
-            h = project(history, self.view)[:, ~self.fixed]  # (k, n, 2)
+            h = to_screen(history, self.view)[:, ~self.fixed]  # (k, n, 2)
             self.trail_lines.set_segments(list(np.swapaxes(h, 0, 1)))
         if t is not None:
             self.clock.set_text(f"t = {t:.2f} s")
@@ -249,7 +263,7 @@ def draw(
         ax,
         q.shape[-1],
         view,
-        _limits(scene, project(q, view), view),
+        _limits(scene, to_screen(q, view), view),
         zigzag=zigzag,
         trail=0,
     )
@@ -418,7 +432,7 @@ def animate(
         ax,
         q.shape[-1],
         view,
-        _limits(scene, project(q, view), view),
+        _limits(scene, to_screen(q, view), view),
         zigzag=zigzag,
         trail=trail,
     )

@@ -123,10 +123,12 @@ def test_draw_a_3d_cloth_and_save_it(tmp_path):
 
 def test_project_turns_and_tilts():
     x = np.array([1.0, 2.0, 3.0])
-    np.testing.assert_allclose(plot.project(x, (0.0, 0.0)), [1.0, 2.0])
-    np.testing.assert_allclose(plot.project(x, (90.0, 0.0)), [3.0, 2.0])
-    np.testing.assert_allclose(plot.project(x, (0.0, 90.0)), [1.0, 3.0], atol=1e-12)
-    np.testing.assert_array_equal(plot.project(x[:2]), x[:2])  # 2D: as it is
+    np.testing.assert_allclose(plot.to_screen(x, (0.0, 0.0)), [1.0, 2.0])
+    np.testing.assert_allclose(plot.to_screen(x, (90.0, 0.0)), [3.0, 2.0])
+    np.testing.assert_allclose(plot.to_screen(x, (0.0, 90.0)), [1.0, 3.0], atol=1e-12)
+    np.testing.assert_array_equal(plot.to_screen(x[:2]), x[:2])  # 2D: as it is
+    with pytest.warns(DeprecationWarning, match="to_screen"):
+        np.testing.assert_array_equal(plot.project(x[:2]), x[:2])  # the old name
 
 
 def test_energy_and_violation_plot_the_numbers():
