@@ -29,6 +29,8 @@ _EXPORTS = {
     "Pin": "constraints",
     "Rod": "constraints",
     "Rows": "constraints",
+    "drive_power": "diagnostics",
+    "drive_work": "diagnostics",
     "energy": "diagnostics",
     "kinetic_energy": "diagnostics",
     "potential_energy": "diagnostics",
@@ -37,6 +39,7 @@ _EXPORTS = {
     "acceleration": "dynamics",
     "applied_force": "dynamics",
     "constraint_force": "dynamics",
+    "constraint_multipliers": "dynamics",
     "solve_info": "dynamics",
     "vector_field": "dynamics",
     "ensemble": "ensemble",
@@ -47,6 +50,7 @@ _EXPORTS = {
     "NBodyGravity": "forces",
     "Potential": "forces",
     "Springs": "forces",
+    "Tether": "forces",
     "RK4": "integrate",
     "SimulationError": "integrate",
     "simulate": "integrate",
@@ -111,6 +115,8 @@ if TYPE_CHECKING:  # the same names, for type checkers and editors
         Rows,
     )
     from .diagnostics import (
+        drive_power,
+        drive_work,
         energy,
         kinetic_energy,
         potential_energy,
@@ -121,12 +127,21 @@ if TYPE_CHECKING:  # the same names, for type checkers and editors
         acceleration,
         applied_force,
         constraint_force,
+        constraint_multipliers,
         solve_info,
         vector_field,
     )
     from .ensemble import ensemble
     from .fit import fit
-    from .forces import Drag, Force, Gravity, NBodyGravity, Potential, Springs
+    from .forces import (
+        Drag,
+        Force,
+        Gravity,
+        NBodyGravity,
+        Potential,
+        Springs,
+        Tether,
+    )
     from .integrate import RK4, SimulationError, simulate
     from .io import FileError, load, save, simulate_to_file
     from .multipliers import (

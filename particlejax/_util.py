@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import inspect
 from collections.abc import Callable
 
 import equinox as eqx
@@ -38,3 +39,38 @@ def as_callable(name: str, f) -> Callable:
     if not callable(f):
         raise TypeError(f"{name}: expected a function, got {f!r}")
     return f if isinstance(f, eqx.Module) else Fn(f)
+
+
+def takes_time(name: str, f, depends_on_time: bool | None = None) -> bool:
+    """Whether the user's function f is f(t, x) (True) or f(x) (False), told apart
+    once, at construction, by its required positional parameters: one means f(x),
+    two mean f(t, x). `depends_on_time` overrides the count; it is needed where the
+    signature says neither (`*args`, or a callable whose signature cannot be read).
+    """
+    if depends_on_time is not None:
+        if not isinstance(depends_on_time, bool):
+            raise TypeError(
+                "depends_on_time: expected True, False or None, got "
+                f"{depends_on_time!r}"
+            )
+        return depends_on_time
+    try:
+        signature = inspect.signature(f)
+    except (TypeError, ValueError):
+        signature = None
+    if signature is not None:
+        params = list(signature.parameters.values())
+        positional = (
+            inspect.Parameter.POSITIONAL_ONLY,
+            inspect.Parameter.POSITIONAL_OR_KEYWORD,
+        )
+        required = sum(p.kind in positional and p.default is p.empty for p in params)
+        varargs = any(p.kind is inspect.Parameter.VAR_POSITIONAL for p in params)
+        if required == 2 or (required == 1 and not varargs):
+            return required == 2
+    raise ValueError(
+        f"{name}: cannot tell f(x) from f(t, x) by its signature "
+        f"({signature if signature is not None else 'unreadable'}); write it with "
+        "one required argument (x) or two (t, x), or pass depends_on_time=True "
+        "or False"
+    )

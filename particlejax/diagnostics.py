@@ -1,5 +1,9 @@
-"""What a state or a trajectory says about itself: energy, constraint violation, and
-the projection of a state onto the constraint manifold."""
+"""What a state or a trajectory says about itself: energy, the work a drive does,
+constraint violation, and the projection of a state onto the constraint manifold.
+
+A driven scene (a constraint C(t, q), a force with a potential U(t, q)) needs the
+time: a trajectory carries its own; a single state takes `t=`.
+"""
 
 from __future__ import annotations
 
@@ -9,72 +13,147 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 from ._util import finite_mass
+from .dynamics import _solve
 from .multipliers import linearize
 from .scene import Scene
 from .state import State, Trajectory
 
 
-def _over_rows(fn, x: State | Trajectory):
-    """Apply fn(q, v) to one state, or to every row of a trajectory (or batch)."""
-    if isinstance(x, (State, Trajectory)):
+def _over_rows(fn, x: State | Trajectory, t=None, *, needs_t=False):
+    """Apply fn(t, q, v) to one state, or to every row of a trajectory (or batch).
+
+    A trajectory brings its own times; a state takes t (required when needs_t,
+    i.e. the scene is driven; else 0, which nothing reads).
+    """
+    if isinstance(x, Trajectory):
+        q, v, t = x.q, x.v, x.t
+    elif isinstance(x, State):
         q, v = x.q, x.v
+        if t is None:
+            if needs_t:
+                raise ValueError(
+                    "t: the scene depends on time (a driven constraint or force), "
+                    "so a single state needs its time: pass t=..."
+                )
+            t = 0.0
+        t = jnp.broadcast_to(jnp.asarray(t, q.dtype), q.shape[:-2])
     else:
         raise TypeError(f"expected a pj.State or pj.Trajectory, got {type(x).__name__}")
+    t = jnp.asarray(t).astype(q.dtype)
     for _ in range(q.ndim - 2):
         fn = jax.vmap(fn)
-    return fn(q, v)
+    return fn(t, q, v)
 
 
 @eqx.filter_jit
 def kinetic_energy(scene: Scene, x: State | Trajectory) -> Float[Array, "*T"]:
     """sum_i m_i |v_i|^2 / 2 over movable particles; shape () or (T,)."""
     m = finite_mass(scene.mass)
-    return _over_rows(lambda q, v: 0.5 * jnp.sum(m[:, None] * v * v), x)
+    return _over_rows(lambda t, q, v: 0.5 * jnp.sum(m[:, None] * v * v), x)
+
+
+def _potential(scene: Scene, t, q):
+    total = jnp.zeros((), q.dtype)
+    for force in scene.forces:
+        u = force.potential_at(t, q, scene.mass)
+        if u is not None:
+            total = total + u
+    return total
+
+
+def _forces_driven(scene: Scene) -> bool:
+    return any(f.depends_on_time for f in scene.forces)
 
 
 @eqx.filter_jit
-def potential_energy(scene: Scene, x: State | Trajectory) -> Float[Array, "*T"]:
-    """The sum of the conservative forces' potentials; shape () or (T,)."""
-
-    def U(q, v):
-        total = jnp.zeros((), q.dtype)
-        for force in scene.forces:
-            u = force.potential(q, scene.mass)
-            if u is not None:
-                total = total + u
-        return total
-
-    return _over_rows(U, x)
+def potential_energy(scene: Scene, x: State | Trajectory, t=None) -> Float[Array, "*T"]:
+    """The sum of the conservative forces' potentials U(q), or U(t, q) for driven
+    ones (`pj.Potential(U(t, q))`, `pj.Tether`) at the state's time; shape () or
+    (T,). t: the time of a single state (a trajectory brings its own)."""
+    U = lambda t, q, v: _potential(scene, t, q)
+    return _over_rows(U, x, t, needs_t=_forces_driven(scene))
 
 
 @eqx.filter_jit
-def energy(scene: Scene, x: State | Trajectory) -> Float[Array, "*T"]:
-    """Kinetic plus potential energy of the conservative forces; shape () or (T,).
+def energy(scene: Scene, x: State | Trajectory, t=None) -> Float[Array, "*T"]:
+    """Kinetic plus potential energy of the conservative forces, T + U(t, q);
+    shape () or (T,). t: the time of a single state (a trajectory brings its own).
 
     Drag and spring damping have no potential: with them energy only decreases.
+    In a driven scene this is the instantaneous mechanical energy, not a conserved
+    total: a moving constraint and a time-dependent potential put energy in and
+    take it out. `drive_work` integrates what they put in, so
+    energy - energy[0] - drive_work is the work of the non-conservative forces
+    (zero without drag or damping).
     """
-    return kinetic_energy(scene, x) + potential_energy(scene, x)
+    return kinetic_energy(scene, x) + potential_energy(scene, x, t)
+
+
+def _drive_power(scene: Scene, t, q, v):
+    """dU/dt at fixed q (summed over forces) plus the constraint force's power
+    Qc . v; shape ()."""
+    dUdt = jax.jvp(lambda t: _potential(scene, t, q), (t,), (jnp.ones_like(t),))[1]
+    _, Qc, _ = _solve(scene, t, State(q, v))
+    return dUdt + jnp.sum(Qc * v)
 
 
 @eqx.filter_jit
-def violation(scene: Scene, x: State | Trajectory) -> tuple[Array, Array]:
-    """(max |C|, max |J v|) over all constraint rows; each shape () or (T,).
+def _jit_drive_power(scene, x, t):
+    return _over_rows(lambda t, q, v: _drive_power(scene, t, q, v), x, t, needs_t=True)
 
-    Zero for a scene without constraints.
+
+def drive_power(scene: Scene, x: State | Trajectory, t=None) -> Float[Array, "*T"]:
+    """The power the drive puts into the scene, shape () or (T,):
+
+        P = sum_f dU_f/dt (at fixed q) + Qc . v,
+
+    the explicit time rate of the driven potentials plus the power of the
+    constraint forces (zero, on the manifold, for constraints fixed in time; the
+    work a moving pin or a spinning wire does). dE/dt = P + Q_nc . v, with Q_nc the
+    forces without a potential (drag, damping, a tether's damper).
+    t: the time of a single state (a trajectory brings its own).
+    """
+    if isinstance(x, (State, Trajectory)) and x.q.ndim == 2:
+        scene.check_state(State(x.q, x.v), t)
+    return _jit_drive_power(scene.resolved(x.q.shape[-1]), x, t)
+
+
+def drive_work(scene: Scene, traj: Trajectory) -> Float[Array, " T"]:
+    """The work the drive has done since the first row, shape (T,), zero at the
+    first: `drive_power` at the saved rows integrated by the trapezoidal rule,
+    so as accurate as the rows are dense (save every step for an accurate
+    balance). In a driven scene without drag or damping,
+    energy(traj) - energy(traj)[0] equals it to that accuracy.
+    """
+    if not isinstance(traj, Trajectory) or traj.q.ndim != 3:
+        raise TypeError("traj: drive_work needs one pj.Trajectory (not a batch)")
+    P = drive_power(scene, traj)
+    steps = 0.5 * (P[1:] + P[:-1]) * jnp.diff(traj.t.astype(P.dtype))
+    return jnp.concatenate([jnp.zeros((1,), P.dtype), jnp.cumsum(steps)])
+
+
+@eqx.filter_jit
+def violation(scene: Scene, x: State | Trajectory, t=None) -> tuple[Array, Array]:
+    """(max |C|, max |dC/dt|) over all constraint rows; each shape () or (T,).
+    dC/dt = J v for constraints fixed in time, J v + dC/dt|_q for driven ones.
+
+    t: the time of a single state, needed when a constraint depends on time (a
+    trajectory brings its own). Zero for a scene without constraints.
     """
 
-    def worst(q, v):
+    def worst(t, q, v):
         if not scene.constraints:
             return jnp.zeros((), q.dtype), jnp.zeros((), q.dtype)
-        jac = linearize(scene.constraints, q, v)
+        jac = linearize(scene.constraints, q, v, t)
         if jac.m == 0:
             return jnp.zeros((), q.dtype), jnp.zeros((), q.dtype)
         return jnp.max(jnp.abs(jac.C)), jnp.max(jnp.abs(jac.Cdot))
 
-    return _over_rows(worst, x)
+    driven = any(c.depends_on_time for c in scene.constraints)
+    return _over_rows(worst, x, t, needs_t=driven)
 
 
-def project(scene: Scene, state: State, *, iterations: int = 20) -> State:
+def project(scene: Scene, state: State, t=None, *, iterations: int = 20) -> State:
     """A nearby state on the constraint manifold, moved in the mass-weighted norm.
 
     Positions: Gauss-Newton steps q <- q - W J^T (J W J^T)^+ C, which move each
@@ -85,20 +164,30 @@ def project(scene: Scene, state: State, *, iterations: int = 20) -> State:
     Velocities: v <- v - W J^T (J W J^T)^+ J v removes the part that breaks J v = 0,
     the mass-weighted nearest velocity with J v = 0. The solve is the scene's own,
     least-squares where constraints are redundant.
+    t: the time, required when a constraint depends on time: then the manifold is
+    C(t, q) = 0 and the velocities are corrected to dC/dt = J v + dC/dt|_q = 0
+    (a bead on a spinning hoop moves with it).
     """
     if not scene.constraints:
         return state
-    scene.check_state(state)
-    return _project(scene.resolved(state.d), state, iterations)
+    driven = any(c.depends_on_time for c in scene.constraints)
+    if driven and t is None:
+        raise ValueError(
+            "t: the scene's constraints depend on time, so the manifold to project "
+            "onto is that of a time: pass pj.project(scene, state, t)"
+        )
+    scene.check_state(state, t)
+    t = jnp.asarray(0.0 if t is None else t, state.q.dtype)
+    return _project(scene.resolved(state.d), state, t, iterations)
 
 
 @eqx.filter_jit
-def _project(scene: Scene, state: State, iterations: int) -> State:
+def _project(scene: Scene, state: State, t, iterations: int) -> State:
     w = scene.inverse_mass
     solver = scene.multipliers  # resolved by project
 
     def correction(q, u, residual):
-        jac = linearize(scene.constraints, q, u)
+        jac = linearize(scene.constraints, q, u, t)
         if jac.m == 0:
             return jnp.zeros_like(q)
         r = residual(jac)

@@ -1,8 +1,10 @@
 """Forces: vectorised blocks, one object for any number of springs or bodies.
 
 A force gives `force(t, q, v, mass) -> (n, d)`; a conservative one also gives
-`potential(q, mass) -> ()`, so `pj.energy` can add the potentials up. Every numeric
-field is an array leaf, so `jax.grad` reaches it.
+`potential(q, mass) -> ()`, so `pj.energy` can add the potentials up (a driven
+one, whose potential moves with time, `potential_at(t, q, mass)` and
+`depends_on_time`). Every numeric field is an array leaf, so `jax.grad` reaches
+it.
 """
 
 from __future__ import annotations
@@ -17,7 +19,7 @@ import numpy as np
 from jaxtyping import Array, Float, Int
 
 from . import _checks
-from ._util import as_callable, finite_mass, safe_norm
+from ._util import as_callable, finite_mass, safe_norm, takes_time
 
 
 class Force(eqx.Module):
@@ -34,6 +36,17 @@ class Force(eqx.Module):
     def potential(self, q, mass) -> Float[Array, ""] | None:
         """Potential energy, shape (); None for forces without one (drag)."""
         return None
+
+    @property
+    def depends_on_time(self) -> bool:
+        """Whether the force's potential depends on t explicitly (a Python bool,
+        fixed at construction)."""
+        return False
+
+    def potential_at(self, t, q, mass) -> Float[Array, ""] | None:
+        """Potential energy at time t, shape (); `potential(q, mass)` for a force
+        fixed in time."""
+        return self.potential(q, mass)
 
     def check(self, n: int, d: int | None = None) -> None:
         """Raise ValueError if the block does not fit a scene of n particles in d
@@ -197,27 +210,142 @@ class NBodyGravity(Force):
 
 
 class Potential(Force):
-    """A force from any energy: F = -grad U(q), U: (n, d) -> scalar.
+    """A force from any energy: F = -grad U(q), U: (n, d) -> scalar; or from an
+    energy that moves with time, U(t, q) (F = -grad_q U(t, q)).
 
     U: a jnp function; to let `jax.grad` reach its parameters, make U an
     `eqx.Module` with those parameters as fields (a closure hides them).
+    U(q) and U(t, q) are told apart once, here, by the number of required
+    positional arguments (one or two); depends_on_time=True or False says it where
+    the signature cannot.
     """
 
     U: Callable
+    time: bool = eqx.field(static=True)
 
-    def __init__(self, U):
+    def __init__(self, U, *, depends_on_time: bool | None = None):
         self.U = as_callable("Potential.U", U)
+        self.time = takes_time("Potential.U", U, depends_on_time)
+
+    @property
+    def depends_on_time(self):
+        return self.time
+
+    def _U(self, t, q):
+        return self.U(jnp.asarray(t, q.dtype), q) if self.time else self.U(q)
 
     def force(self, t, q, v, mass):
-        return -jax.grad(self.U)(q)
+        return -jax.grad(lambda q: self._U(t, q))(q)
 
     def potential(self, q, mass):
+        if self.time:
+            raise ValueError("Potential.U depends on time: call potential_at(t, q, m)")
         return self.U(q)
+
+    def potential_at(self, t, q, mass):
+        return self._U(t, q)
 
     def check(self, n, d=None):
         if d is None:
             return
         q = jax.ShapeDtypeStruct((n, d), jnp.result_type(float))
-        shape = jax.eval_shape(self.U, q).shape
+        t = jax.ShapeDtypeStruct((), jnp.result_type(float))
+        shape = (
+            jax.eval_shape(self.U, t, q) if self.time else jax.eval_shape(self.U, q)
+        ).shape
         if shape != ():
             raise ValueError(f"Potential.U must return a scalar, got shape {shape}")
+
+
+def _is_drive(x) -> bool:
+    return callable(x) and not isinstance(x, jax.Array)
+
+
+class Tether(Force):
+    """Zero-length damped springs from particles i[k] to points target[k] that may
+    move: how a mouse pulls a particle.
+
+        F_i = -ks (q_i - p) - kd (v_i - p'),   U = sum_k ks/2 |q_i - p|^2,
+
+    with p = target(t) and its velocity p' from autodiff.
+    i: particle indices, shape (k,) (a particle may have several tethers).
+    target: points, shape (k, d) or (d,), or a function of time target(t) ->
+    (k, d) or (d,) (make it an `eqx.Module` for `jax.grad` to reach its
+    parameters). ks: stiffness >= 0, kd: damping >= 0, each shape (k,) or ().
+    The damper acts on the velocity relative to the target; its power is not the
+    drive's (`pj.drive_power` counts dU/dt only), it is a non-conservative force.
+    """
+
+    i: Int[Array, " k"]
+    target: Float[Array, "k d"] | Callable
+    ks: Float[Array, " k"]
+    kd: Float[Array, " k"]
+
+    def __init__(self, i, target, ks, kd=0.0):
+        self.i = _checks.as_index("Tether.i", i)
+        k = self.i.shape[0]
+        if _is_drive(target):
+            self.target = as_callable("Tether.target", target)
+            t = jax.ShapeDtypeStruct((), jnp.result_type(float))
+            try:
+                shape = jax.eval_shape(self.target, t).shape
+            except Exception as e:
+                raise ValueError(
+                    f"Tether.target: calling it with a time t failed: {e}"
+                ) from e
+        else:
+            self.target = _checks.as_float("Tether.target", target, ndim=(1, 2))
+            shape = self.target.shape
+        if len(shape) not in (1, 2) or (len(shape) == 2 and shape[0] != k):
+            raise ValueError(
+                f"Tether.target: expected points of shape ({k}, d) or (d,), got {shape}"
+            )
+        if shape[-1] not in (2, 3):
+            raise ValueError(
+                f"Tether.target: points must have 2 or 3 coordinates, got {shape}"
+            )
+        self.ks = _checks.per_element("Tether.ks", ks, (k,), "tethers")
+        self.kd = _checks.per_element("Tether.kd", kd, (k,), "tethers")
+
+    @property
+    def depends_on_time(self):
+        return _is_drive(self.target)
+
+    def _points(self, t, dtype):
+        """(p, p'), shape (k, d) each."""
+        k = self.i.shape[0]
+        if not self.depends_on_time:
+            p = jnp.broadcast_to(self.target, (k, self.target.shape[-1]))
+            return p, jnp.zeros_like(p)
+        t = jnp.asarray(t, dtype)
+        p, dp = jax.jvp(self.target, (t,), (jnp.ones_like(t),))
+        shape = (k, p.shape[-1])
+        return jnp.broadcast_to(p, shape), jnp.broadcast_to(dp, shape)
+
+    def force(self, t, q, v, mass):
+        p, dp = self._points(t, q.dtype)
+        f = -self.ks[:, None] * (q[self.i] - p) - self.kd[:, None] * (v[self.i] - dp)
+        return jnp.zeros_like(q).at[self.i].add(f)
+
+    def potential(self, q, mass):
+        if self.depends_on_time:
+            raise ValueError("Tether.target depends on time: call potential_at(t, ...)")
+        return self.potential_at(0.0, q, mass)
+
+    def potential_at(self, t, q, mass):
+        p, _ = self._points(t, q.dtype)
+        return 0.5 * jnp.sum(self.ks * jnp.sum((q[self.i] - p) ** 2, axis=-1))
+
+    def dimension(self):
+        if self.depends_on_time:
+            t = jax.ShapeDtypeStruct((), jnp.result_type(float))
+            return jax.eval_shape(self.target, t).shape[-1]
+        return self.target.shape[-1]
+
+    def check(self, n, d=None):
+        _checks.check_range("Tether.i", self.i, n)
+        if d is not None and self.dimension() != d:
+            raise ValueError(
+                f"Tether.target: points of dimension {self.dimension()} in a scene "
+                f"of dimension d = {d}"
+            )

@@ -22,7 +22,7 @@ import numpy as np
 import optimistix as optx
 
 from . import _checks
-from .dynamics import applied_force, vector_field
+from .dynamics import applied_force, trajectory_multipliers, vector_field
 from .multipliers import linearize
 from .scene import Scene
 from .state import (
@@ -175,9 +175,10 @@ def _manifold_tolerance(q, v):
 
 
 @eqx.filter_jit
-def _violation(scene: Scene, state: State, tol):
-    """(max |C|, max |J v|, their tolerances, whether either is exceeded)."""
-    jac = linearize(scene.constraints, state.q, state.v)
+def _violation(scene: Scene, state: State, tol, t0):
+    """(max |C|, max |dC/dt|, their tolerances, whether either is exceeded), at the
+    start time t0 (which driven constraints read)."""
+    jac = linearize(scene.constraints, state.q, state.v, t0)
     c = jnp.max(jnp.abs(jac.C), initial=0.0)
     cdot = jnp.max(jnp.abs(jac.Cdot), initial=0.0)
     tol_c, tol_cdot = (
@@ -186,11 +187,12 @@ def _violation(scene: Scene, state: State, tol):
     return c, cdot, tol_c, tol_cdot, (c > tol_c) | (cdot > tol_cdot)
 
 
-def _check_on_manifold(scene: Scene, state: State, tol):
-    """Refuse a state off C = 0 or J v = 0, pointing to pj.project."""
+def _check_on_manifold(scene: Scene, state: State, tol, t0=0.0):
+    """Refuse a state off C = 0 or dC/dt = 0 at t0, pointing to pj.project."""
     if not scene.constraints:
         return state
-    c, cdot, tol_c, tol_cdot, bad = _violation(scene, state, tol)
+    t0 = jnp.asarray(t0, state.q.dtype)
+    c, cdot, tol_c, tol_cdot, bad = _violation(scene, state, tol, t0)
     hint = (
         "the initial state is off the constraint manifold (|C| or |J v| above "
         "tolerance); call pj.project(scene, state) first, or pass a larger manifold_tol"
@@ -409,9 +411,9 @@ def _plan(
     functions built on it."""
     if not isinstance(scene, Scene):
         raise TypeError(f"scene: expected a pj.Scene, got {type(scene).__name__}")
-    scene.check_state(state0)
-    scene = scene.resolved(state0.d)
     t0 = _number("t0", t0, positive=False)
+    scene.check_state(state0, t0)
+    scene = scene.resolved(state0.d)
     t1 = _number("t1", t1, positive=False)
     dt = _number("dt", dt)
     if t1 <= t0:
@@ -427,7 +429,7 @@ def _plan(
         a = _checks.values(x)
         if a is not None and not np.all(np.isfinite(a)):
             raise ValueError(f"{name}: must be finite, got {a}")
-    state0 = _check_on_manifold(scene, state0, manifold_tol)
+    state0 = _check_on_manifold(scene, state0, manifold_tol, t0)
     solver = RK4() if solver is None else solver
     if isinstance(solver, diffrax.SemiImplicitEuler):
         _check_separable(scene, state0)
@@ -474,6 +476,7 @@ def simulate(
     progress: bool = False,
     adjoint: diffrax.AbstractAdjoint | None = None,
     manifold_tol: float | None = None,
+    save_multipliers: bool = False,
     **diffrax_options,
 ) -> Trajectory:
     """Integrate `scene` from `state0` over [t0, t1].
@@ -501,7 +504,11 @@ def simulate(
     manifold_tol: the |C| and |J v| above which state0 is refused; default
     MANIFOLD_RTOL (1e-3) of the positions' extent and of the speed scale, so the
     last state of a run (`trajectory.state(-1)`) is a legal start while a state
-    really off C = 0 is refused; `math.inf` turns the check off.
+    really off C = 0 is refused; `math.inf` turns the check off. For a driven
+    scene the check reads the constraints at t0, so a continued run passes t0.
+    save_multipliers: also record `pj.constraint_multipliers` at every saved row,
+    as `trajectory.multipliers` (a tuple per constraint block, each with a leading
+    axis T); else it is None.
     diffrax_options: passed on to `diffrax.diffeqsolve`.
 
     Returns a `pj.Trajectory` with t (T,), q and v (T, n, d). Usable inside
@@ -537,6 +544,17 @@ def simulate(
         meter,
         diffrax_options,
     )
+    if not isinstance(save_multipliers, bool):
+        raise TypeError(
+            f"save_multipliers: expected True or False, got {save_multipliers!r}"
+        )
+    if save_multipliers:
+        traj = eqx.tree_at(
+            lambda tr: tr.multipliers,
+            traj,
+            trajectory_multipliers(plan.scene, traj),
+            is_leaf=lambda x: x is None,
+        )
     if not throw:
         return traj
     status = traj.status

@@ -149,8 +149,9 @@ class Scene(eqx.Module):
                 return d
         return None
 
-    def check_state(self, state: State) -> None:
-        """Shapes of `state` must fit the scene: q, v of shape (n, d), d = 2 or 3."""
+    def check_state(self, state: State, t=None) -> None:
+        """Shapes of `state` must fit the scene: q, v of shape (n, d), d = 2 or 3.
+        t: the time, for the driven constraints' normals (skipped without it)."""
         if not isinstance(state, State):
             raise TypeError(f"state: expected a pj.State, got {type(state).__name__}")
         if state.q.ndim != 2 or state.q.shape[0] != self.n:
@@ -160,7 +161,7 @@ class Scene(eqx.Module):
                 f"({self.n}, {state.q.shape[-1]})"
             )
         self.check(state.d)
-        _check_normals(self.constraints, state)
+        _check_normals(self.constraints, state, t)
 
 
 def _check_pins_once(constraints) -> None:
@@ -185,12 +186,12 @@ def _check_pins_once(constraints) -> None:
 
 
 @eqx.filter_jit
-def _linearize(block, q, v):
+def _linearize(block, q, v, t):
     # One small program per block and shape, cheaper than op-by-op dispatch.
-    return block.linearize(q, v)
+    return block.linearize(q, v, t) if block.depends_on_time else block.linearize(q, v)
 
 
-def _check_normals(constraints, state: State) -> None:
+def _check_normals(constraints, state: State, t=None) -> None:
     """Refuse a state at which a constraint row has no gradient (grad phi = 0 on a
     wire, an Implicit whose Jacobian row vanishes): there the constraint exerts no
     force, so the particle would leave it silently."""
@@ -203,8 +204,10 @@ def _check_normals(constraints, state: State) -> None:
             # Their gradients vanish only where C != 0 (a rod of length 0, a bead
             # at a circle's centre), which the manifold check refuses anyway.
             continue
+        if block.depends_on_time and t is None:
+            continue  # a driven block's normals need the time
         with jax.ensure_compile_time_eval():
-            rows = _linearize(block, state.q, state.v)
+            rows = _linearize(block, state.q, state.v, t)
         G = _checks.values(rows.G)
         if G is None or G.shape[0] == 0:
             continue  # a traced parameter (e.g. a wire's, under jax.grad): no values

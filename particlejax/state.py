@@ -106,6 +106,9 @@ class Trajectory(eqx.Module):
     q: positions, shape (T, n, d).
     v: velocities, shape (T, n, d).
     status: how the rollout ended; None for trajectories built by hand.
+    multipliers: the constraint forces at every row (`pj.constraint_multipliers`,
+    a tuple per constraint block, each with a leading axis T) when
+    `pj.simulate(..., save_multipliers=True)` recorded them; else None.
 
     After a failure, the row of the failing step may hold a non-finite state at a
     finite time and later rows hold `inf`; `valid` marks the finite rows and
@@ -117,6 +120,7 @@ class Trajectory(eqx.Module):
     q: Float[Array, "*b T n d"]
     v: Float[Array, "*b T n d"]
     status: Status | None = None
+    multipliers: tuple | None = None
 
     @property
     def valid(self):
@@ -133,8 +137,17 @@ class Trajectory(eqx.Module):
             raise ValueError("completed() works on one trajectory, not a batch")
         # Keep the prefix up to the first bad row, not every finite row after it.
         stop = int(np.argmin(keep)) if not keep.all() else keep.size
+        multipliers = (
+            None
+            if self.multipliers is None
+            else tuple(x[:stop] for x in self.multipliers)
+        )
         return Trajectory(
-            self.t[:stop], self.q[:stop], self.v[:stop], status=self.status
+            self.t[:stop],
+            self.q[:stop],
+            self.v[:stop],
+            status=self.status,
+            multipliers=multipliers,
         )
 
     def state(self, k: int = -1) -> State:

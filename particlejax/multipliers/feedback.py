@@ -1,6 +1,10 @@
 """Baumgarte feedback and the right-hand side of the multiplier system,
 
 b = -Jdot v - J W Q - ks C - kd Cdot.
+
+For a driven block (C(t, q)) `jac.jdotv` and `jac.Cdot` hold the total time
+derivatives (with the mixed and dt-dt terms), so the same b makes
+d2C/dt2 = -ks C - kd Cdot hold for it too.
 """
 
 from __future__ import annotations

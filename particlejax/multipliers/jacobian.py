@@ -42,12 +42,13 @@ class Jacobian(eqx.Module):
 
     @property
     def Cdot(self) -> Float[Array, " m"]:
-        """J v, shape (m,)."""
+        """dC/dt = J v (+ the explicit dC/dt of driven blocks), shape (m,)."""
         return self._cat("Cdot")
 
     @property
     def jdotv(self) -> Float[Array, " m"]:
-        """Jdot v, shape (m,)."""
+        """Jdot v (+ 2 (dJ/dt) v + d2C/dt2 of driven blocks), shape (m,): the
+        second total derivative of C less J a."""
         return self._cat("jdotv")
 
     def mv(self, u: Float[Array, "n d"]) -> Float[Array, " m"]:
@@ -112,7 +113,18 @@ def _coupling(w, index_a, G_a, index_b, G_b):
     return jnp.sum(jnp.where(same, w[index_a][:, :, None] * dots, 0.0), axis=(1, 2))
 
 
-def linearize(constraints, q, v) -> Jacobian:
-    """Linearise every constraint block at (q, v); blocks of no rows are left out."""
-    rows = (c.linearize(q, v) for c in constraints)
+def block_rows(constraints, q, v, t=None) -> list:
+    """Each block's `Rows` at (q, v), and time t for the driven ones (a block fixed
+    in time never sees t, so a scene without drives compiles as if t did not
+    exist). A driven block with t = None raises ValueError."""
+    return [
+        c.linearize(q, v, t) if c.depends_on_time else c.linearize(q, v)
+        for c in constraints
+    ]
+
+
+def linearize(constraints, q, v, t=None) -> Jacobian:
+    """Linearise every constraint block at (q, v) (and time t, which driven blocks
+    need); blocks of no rows are left out."""
+    rows = block_rows(constraints, q, v, t)
     return Jacobian(tuple(r for r in rows if r.C.shape[0] > 0), q.shape[0])
