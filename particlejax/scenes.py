@@ -3,6 +3,7 @@ suffices, on the constraint manifold, with the physical parameters as arguments.
 
     pendulum, double_pendulum, chain, spring, orbit      the classics
     cloth, bead_on_wire, tinkertoy, jelly, nbody         bigger and stranger
+    hoop, kapitza                                         driven: constraints that move
 
 Index arrays are built with NumPy here, once; nothing loops over elements inside a
 traced function.
@@ -536,3 +537,85 @@ def nbody(
     v -= (m[:, None] * v).sum(axis=0) / m.sum()
     scene = Scene(jnp.asarray(m), [NBodyGravity(G, softening)])
     return scene, State(jnp.asarray(q), jnp.asarray(v))
+
+
+# ----------------------------------------------------------------------------------
+# Driven scenes: constraints that depend on time.
+
+
+class HoopPlane(eqx.Module):
+    """phi(t, x) = n(t) . x, n(t) = (-sin wt, cos wt, 0): the plane of a hoop that
+    spins at angular velocity w about the vertical z axis through its centre, the
+    origin. A module, so `jax.grad` reaches w."""
+
+    w: Float[Array, ""]
+
+    def __call__(self, t, x):
+        return -jnp.sin(self.w * t) * x[0] + jnp.cos(self.w * t) * x[1]
+
+
+def hoop(
+    w: float = 5.0,
+    radius: float = 1.0,
+    angle: float = 0.5,
+    g: float = 9.81,
+    mass: float = 1.0,
+):
+    """A bead on a circular hoop of `radius` spinning at angular velocity w about
+    its vertical diameter (3D, z up, centre at the origin), released at `angle`
+    from the bottom, moving with the hoop.
+
+    Two constraints: the sphere |q| = radius (`OnCircle` in 3D) and the hoop's
+    moving plane (`OnSurface` with `HoopPlane`, phi(t, x)). The bead's relative
+    equilibrium is the bottom for w^2 <= g / radius and cos(angle) = g / (w^2
+    radius) above it.
+    """
+    w = jnp.asarray(w, dtype=jnp.result_type(float))
+    _check_positive("radius", radius)
+    scene = Scene(
+        jnp.array([mass]),
+        [Gravity([0.0, 0.0, -g])],
+        [OnCircle([0], [0.0, 0.0, 0.0], radius), OnSurface([0], HoopPlane(w))],
+    )
+    s, c = np.sin(angle), np.cos(angle)
+    q = radius * jnp.array([[s, 0.0, -c]])
+    v = jnp.stack([jnp.zeros(()), w * radius * s, jnp.zeros(())])[None]
+    return scene, State(q, v)
+
+
+class ShakenPivot(eqx.Module):
+    """The pivot's path (0, a cos(W t)): shaken vertically with amplitude a and
+    angular frequency W. A module, so `jax.grad` reaches a and W."""
+
+    a: Float[Array, ""]
+    W: Float[Array, ""]
+
+    def __call__(self, t):
+        return jnp.stack([jnp.zeros_like(t), self.a * jnp.cos(self.W * t)])
+
+
+def kapitza(
+    amplitude: float = 0.05,
+    frequency: float = 150.0,
+    length: float = 1.0,
+    angle: float = 0.1,
+    g: float = 9.81,
+    mass: float = 1.0,
+):
+    """Kapitza's pendulum: a bob on a rod of `length` whose pivot is shaken
+    vertically, (0, amplitude cos(frequency t)), released at rest `angle` from the
+    upward vertical. The inverted position is stable when
+    (amplitude frequency)^2 > 2 g length (the default: 56 > 19.6).
+
+    One particle on a circle whose centre moves (`OnCircle` with center(t)).
+    """
+    _check_positive("length", length)
+    pivot = ShakenPivot(
+        jnp.asarray(amplitude, dtype=jnp.result_type(float)),
+        jnp.asarray(frequency, dtype=jnp.result_type(float)),
+    )
+    scene = Scene(
+        jnp.array([mass]), [Gravity([0.0, -g])], [OnCircle([0], pivot, length)]
+    )
+    bob = pivot(jnp.zeros(())) + length * jnp.array([np.sin(angle), np.cos(angle)])
+    return scene, State(bob[None])
