@@ -13,7 +13,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 from ._util import finite_mass
-from .dynamics import _solve
+from .dynamics import _acceleration, _solve
 from .multipliers import linearize
 from .scene import Scene
 from .state import State, Trajectory
@@ -118,17 +118,32 @@ def drive_power(scene: Scene, x: State | Trajectory, t=None) -> Float[Array, "*T
     return _jit_drive_power(scene.resolved(x.q.shape[-1]), x, t)
 
 
+@eqx.filter_jit
+def _power_and_rate(scene: Scene, traj: Trajectory):
+    """P and dP/dt along the motion (a jvp along (1, v, a)) at every row."""
+
+    def one(t, q, v):
+        a = _acceleration(scene, t, State(q, v))
+        f = lambda t, q, v: _drive_power(scene, t, q, v)
+        return jax.jvp(f, (t, q, v), (jnp.ones_like(t), v, a))
+
+    return jax.vmap(one)(traj.t.astype(traj.q.dtype), traj.q, traj.v)
+
+
 def drive_work(scene: Scene, traj: Trajectory) -> Float[Array, " T"]:
     """The work the drive has done since the first row, shape (T,), zero at the
-    first: `drive_power` at the saved rows integrated by the trapezoidal rule,
-    so as accurate as the rows are dense (save every step for an accurate
-    balance). In a driven scene without drag or damping,
+    first: `drive_power` integrated over the saved rows by the corrected
+    trapezoidal rule, h/2 (P0 + P1) + h^2/12 (P0' - P1'), with P' = dP/dt along
+    the motion from autodiff (fourth order in the rows' spacing h; save every step
+    for an accurate balance). In a driven scene without drag or damping,
     energy(traj) - energy(traj)[0] equals it to that accuracy.
     """
     if not isinstance(traj, Trajectory) or traj.q.ndim != 3:
         raise TypeError("traj: drive_work needs one pj.Trajectory (not a batch)")
-    P = drive_power(scene, traj)
-    steps = 0.5 * (P[1:] + P[:-1]) * jnp.diff(traj.t.astype(P.dtype))
+    scene.check_state(traj.state(0), traj.t[0])
+    P, dP = _power_and_rate(scene.resolved(traj.q.shape[-1]), traj)
+    h = jnp.diff(traj.t.astype(P.dtype))
+    steps = 0.5 * h * (P[1:] + P[:-1]) + h**2 / 12 * (dP[:-1] - dP[1:])
     return jnp.concatenate([jnp.zeros((1,), P.dtype), jnp.cumsum(steps)])
 
 

@@ -3,6 +3,8 @@ and the constraint forces as results, against closed forms and finite difference
 nobody here wrote (float64)."""
 
 import math
+import re
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -230,7 +232,7 @@ def test_continued_run_equals_one_run_and_start_check_reads_t0():
     # The same state is off the manifold of another time (the pivot has moved and
     # moves at another speed): refused, with t0 carrying the drive's phase.
     with pytest.raises(ValueError, match="off the constraint manifold"):
-        pj.simulate(scene, first.state(-1), 1.5, 1e-3, t0=0.5 + 0.0 * 1e-3 + 0.021)
+        pj.simulate(scene, first.state(-1), 1.52, 1e-3, t0=0.52)
 
 
 def test_start_check_refuses_a_state_not_moving_with_the_drive():
@@ -285,8 +287,7 @@ def test_drive_work_balances_energy_tether_and_hoop():
     E = pj.energy(scene, traj)
     work = pj.drive_work(scene, traj)
     assert float(jnp.abs(work).max()) > 0.1
-    # The trapezoidal rule's error over 3000 rows: ~1e-6 of the work done.
-    np.testing.assert_allclose(E - E[0], work, atol=1e-5)
+    np.testing.assert_allclose(E - E[0], work, atol=1e-9)
     # The spinning hoop does work w dL_z (the Jacobi integral E - w L_z is
     # conserved in a frame spinning with the hoop).
     w = 5.0
@@ -296,7 +297,8 @@ def test_drive_work_balances_energy_tether_and_hoop():
     Lz = x[:, 0] * v[:, 1] - x[:, 1] * v[:, 0]
     work = pj.drive_work(hoop, traj)
     assert float(jnp.abs(work).max()) > 1.0
-    np.testing.assert_allclose(work, w * (Lz - Lz[0]), atol=5e-5)
+    # ~1e-6 of the work: the Baumgarte feedback's share of Qc . v, and RK4's error.
+    np.testing.assert_allclose(work, w * (Lz - Lz[0]), atol=1e-5)
     E = pj.energy(hoop, traj)
     np.testing.assert_allclose(E - E[0], work, atol=1e-5)
     # A single state needs its time when the potential moves.
@@ -390,3 +392,20 @@ def test_static_scene_compiles_as_before():
     # The same rods with a schedule do more (the time terms): the count can tell.
     driven = pj.Rod(rod.i, rod.j, lambda t: rod.length)
     assert count(lambda q, v: driven.linearize(q, v, 0.0)) > count(new)
+
+
+# ----------------------------------------------------------------------------------
+# The README's driven example runs as written, and says what it prints.
+
+
+def test_readme_driven_example(capsys):
+    text = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    heading = "## Driven scenes and constraint forces"
+    found = re.search(rf"{re.escape(heading)}.*?```python\n(.*?)```", text, re.S)
+    assert found, "README: no python block under the driven heading"
+    exec(compile(found.group(1), "README.md", "exec"), {})
+    angle, pull, balance = capsys.readouterr().out.split("\n")[:3]
+    assert float(angle) < 0.3  # upright
+    assert float(pull) > 100 * 9.81
+    work, error = map(float, balance.split())
+    assert work > 1 and error < 1e-4 * work
