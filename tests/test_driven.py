@@ -3,7 +3,10 @@ and the constraint forces as results, against closed forms and finite difference
 nobody here wrote (float64)."""
 
 import math
+import os
 import re
+import subprocess
+import sys
 from pathlib import Path
 
 import jax
@@ -409,3 +412,29 @@ def test_readme_driven_example(capsys):
     assert float(pull) > 100 * 9.81
     work, error = map(float, balance.split())
     assert work > 1 and error < 1e-4 * work
+
+
+def test_driven_scene_in_float32():
+    # JAX's default float32, x64 off, in a fresh process: a moving pin, a shaken
+    # pivot's tension and a tether run in the state's own dtype.
+    code = """
+import jax, jax.numpy as jnp, particlejax as pj
+path = lambda t: jnp.stack([jnp.cos(2 * t), jnp.sin(2 * t)])
+scene = pj.Scene(jnp.ones(1), [pj.Gravity([0.0, -9.81]), pj.Tether([0], path, 1.0)],
+                 [pj.Pin([0], path)])
+s0 = pj.State(path(jnp.zeros(()))[None], jnp.array([[0.0, 2.0]]))
+traj = pj.simulate(scene, s0, 1.0, 1e-3, save_every=100, save_multipliers=True)
+err = jnp.max(jnp.abs(traj.q[:, 0] - jax.vmap(path)(traj.t)))
+k, k0 = pj.scenes.kapitza()
+t = pj.constraint_multipliers(k, 0.0, k0)[0]
+print(traj.q.dtype, traj.multipliers[0].dtype, float(err), t.dtype,
+      pj.energy(scene, traj).dtype)
+"""
+    env = {**os.environ, "JAX_ENABLE_X64": "0"}
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, env=env
+    )
+    assert out.returncode == 0, out.stderr[-2000:]
+    q, lam, err, tension, energy = out.stdout.split()
+    assert q == lam == tension == energy == "float32"
+    assert float(err) < 1e-4
