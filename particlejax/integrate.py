@@ -515,6 +515,10 @@ def simulate(
     `jax.jit`, `jax.vmap` and `jax.grad` (t0, t1, dt, save_every are then Python
     numbers closed over, since they fix the trajectory's length).
     """
+    if not isinstance(save_multipliers, bool):
+        raise TypeError(
+            f"save_multipliers: expected True or False, got {save_multipliers!r}"
+        )
     plan = _plan(
         scene,
         state0,
@@ -544,10 +548,6 @@ def simulate(
         meter,
         diffrax_options,
     )
-    if not isinstance(save_multipliers, bool):
-        raise TypeError(
-            f"save_multipliers: expected True or False, got {save_multipliers!r}"
-        )
     if save_multipliers:
         traj = eqx.tree_at(
             lambda tr: tr.multipliers,
