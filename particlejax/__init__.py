@@ -45,6 +45,7 @@ _EXPORTS = {
     "ensemble": "ensemble",
     "fit": "fit",
     "Drag": "forces",
+    "Floor": "forces",
     "Force": "forces",
     "Gravity": "forces",
     "NBodyGravity": "forces",
@@ -54,6 +55,8 @@ _EXPORTS = {
     "RK4": "integrate",
     "SimulationError": "integrate",
     "simulate": "integrate",
+    "FastProjection": "integrators",
+    "RATTLE": "integrators",
     "FileError": "io",
     "load": "io",
     "save": "io",
@@ -135,6 +138,7 @@ if TYPE_CHECKING:  # the same names, for type checkers and editors
     from .fit import fit
     from .forces import (
         Drag,
+        Floor,
         Force,
         Gravity,
         NBodyGravity,
@@ -143,6 +147,7 @@ if TYPE_CHECKING:  # the same names, for type checkers and editors
         Tether,
     )
     from .integrate import RK4, SimulationError, simulate
+    from .integrators import RATTLE, FastProjection
     from .io import FileError, load, save, simulate_to_file
     from .multipliers import (
         CG,

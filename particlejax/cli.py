@@ -64,6 +64,9 @@ SOLVERS = {
     "dopri5": ("diffrax.Dopri5", True),
     "dopri8": ("diffrax.Dopri8", True),
     "kvaerno5": ("diffrax.Kvaerno5", True),
+    # Position-level projection (pj.integrators): exact constraints, large steps.
+    "rattle": ("particlejax.RATTLE", False),
+    "fast-projection": ("particlejax.FastProjection", False),
 }
 RTOL, ATOL = 1e-6, 1e-8  # the adaptive solvers' defaults
 
@@ -74,10 +77,14 @@ CACHE_ENV = "PARTICLEJAX_CACHE_DIR"
 _OFF = ("", "0", "off", "no", "none", "false")
 
 
-def multiplier_solvers() -> dict[str, str]:
-    """The --multipliers choices: name -> the pj.MultiplierSolver class that makes
-    it. The one place the command line names the family's members."""
-    return {"auto": "Auto", "dense": "Dense", "cg": "CG", "tridiagonal": "Tridiagonal"}
+def multiplier_solvers() -> dict:
+    """The --multipliers choices: name -> the pj.MultiplierSolver class, from the
+    family's registry (`pj.multipliers.solvers()`), so a solver that subclasses
+    the base with a `name` is a choice too. Imports JAX: called once the other
+    arguments are good."""
+    from particlejax.multipliers import solvers
+
+    return solvers()
 
 
 class UsageError(Exception):
@@ -328,10 +335,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     run.add_argument(
         "--multipliers",
-        choices=list(multiplier_solvers()),
-        help="how the multiplier system is solved: "
-        f"{', '.join(multiplier_solvers())} (default: the scene's own, pj.Auto(), "
-        "which picks from the scene's structure)",
+        metavar="NAME",
+        help="how the multiplier system is solved: a registered multiplier solver "
+        "(pj.multipliers.solvers(): auto, cg, dense, tridiagonal and any solver "
+        "that subclasses pj.MultiplierSolver with a name; default: the scene's "
+        "own, pj.Auto(), which picks from the scene's structure)",
     )
     run.add_argument(
         "--rtol", type=_positive, help=f"adaptive solvers only (default {RTOL:g})"
@@ -606,7 +614,14 @@ def _make_scene(name: str, params: dict, multipliers: str | None):
     try:
         scene, state0 = getattr(pj.scenes, name)(**params)
         if multipliers is not None:
-            solver = getattr(pj, multiplier_solvers()[multipliers])()
+            family = multiplier_solvers()
+            if multipliers not in family:
+                raise UsageError(
+                    f"particlejax run: error: --multipliers: unknown solver "
+                    f"{multipliers!r}; choose from {', '.join(sorted(family))}"
+                    f"{_close(multipliers, family)}"
+                )
+            solver = family[multipliers]()
             scene = pj.Scene(
                 scene.mass,
                 scene.forces,
@@ -656,16 +671,6 @@ def run(args, clock: _Clock | None = None) -> int:
     _check_movie_tools(out)
     t1 = _whole_steps(args, t1, dt)
     cache = cache_dir(args)
-    if cache is not None and "equinox" not in sys.modules:
-        # JAX never stores a program with a host callback in its persistent cache,
-        # and diffrax checks the sign of (t1 - t0) * dt0 with eqx.error_if, a
-        # callback once t0, t1 and dt are traced, as pj.simulate passes them: so
-        # the rollout would compile afresh every run. "nan" turns equinox's checks
-        # into NaN, no callback; the CLI has checked those signs already, and a
-        # rollout's own failures reach it as pj.simulate's status codes, not
-        # through error_if. (Read once, when equinox is first imported.)
-        os.environ.setdefault("EQX_ON_ERROR", "nan")
-
     import jax
 
     jax.config.update("jax_enable_x64", not args.float32)

@@ -11,6 +11,7 @@ the same call.
 from __future__ import annotations
 
 import math
+import warnings
 from collections.abc import Callable
 from typing import ClassVar
 
@@ -29,6 +30,7 @@ from .state import (
     MAX_STEPS,
     NONFINITE,
     OK,
+    REASONS,
     SOLVER_FAILED,
     State,
     Status,
@@ -85,6 +87,28 @@ class RK4(diffrax.AbstractSolver):
 
     def func(self, terms, t0, y0, args):
         return terms.vf(t0, y0, args)
+
+
+class _Grid(diffrax.AbstractStepSizeController):
+    """Fixed steps to the times ts, shape (N + 1,), as `diffrax.StepTo` takes
+    them, without StepTo's runtime checks of ts (`_plan` checked them in NumPy): a
+    compiled rollout then holds no host callback, which JAX's persistent
+    compilation cache refuses to store."""
+
+    ts: jax.Array
+
+    def wrap(self, direction):
+        return self  # t1 > t0: direction is +1
+
+    def init(self, terms, t0, t1, y0, dt0, args, func, error_order):
+        return self.ts[1], 2
+
+    def adapt_step_size(
+        self, t0, t1, y0, y1_candidate, args, y_error, error_order, controller_state
+    ):
+        next_t1 = self.ts[jnp.minimum(controller_state, self.ts.shape[0] - 1)]
+        ok = diffrax.RESULTS.successful
+        return True, t1, next_t1, False, controller_state + 1, ok
 
 
 class SimulationError(RuntimeError):
@@ -205,7 +229,42 @@ def _check_on_manifold(scene: Scene, state: State, tol, t0=0.0):
                 f"{float(tol_cdot):.3g})"
             )
         return state
+    _warn_if_geometry_is_traced(scene, state)
     return eqx.error_if(state, bad, f"particlejax.simulate: {hint}")
+
+
+def _warn_if_geometry_is_traced(scene: Scene, state: State) -> None:
+    """Under jax.grad with respect to a constraint's parameters (a rod length, a
+    pin point) the start state, if it is fixed, stays where it was: at a nudged
+    parameter it lies off the manifold, so the derivative is that of another
+    problem (a start the feedback pulls back). Say so, with the route that works."""
+    traced = lambda tree: any(
+        isinstance(x, jax.core.Tracer) for x in jax.tree.leaves(tree)
+    )
+    if traced(scene.constraints) and not traced(state):
+        warnings.warn(
+            "particlejax.simulate: the constraints' parameters are traced (e.g. "
+            "under jax.grad with respect to a rod length) but state0 is fixed, so "
+            "the derivative moves the start off the constraint manifold; build the "
+            "scene and its state together from the parameter (as "
+            "pj.scenes.chain(n, length=L) does) or pj.project the state inside the "
+            "differentiated function",
+            stacklevel=4,
+        )
+
+
+def _check_driven(scene: Scene, solver) -> None:
+    """The position-level integrators project onto C(q) = 0: refuse C(t, q)."""
+    from .integrators import RATTLE, FastProjection
+
+    if isinstance(solver, (RATTLE, FastProjection)) and any(
+        c.depends_on_time for c in scene.constraints
+    ):
+        raise ValueError(
+            f"solver: pj.{type(solver).__name__}() projects onto constraints fixed "
+            "in time, C(q) = 0, and this scene has a driven one, C(t, q); use "
+            "pj.RK4() or another diffrax solver"
+        )
 
 
 def _check_separable(scene: Scene, state: State) -> None:
@@ -243,7 +302,7 @@ def _with_tolerances(solver, controller, dtype):
     """Implicit solvers take their Newton tolerances from an adaptive controller; at
     fixed steps give them tolerances of the dtype instead."""
     if not isinstance(solver, diffrax.AbstractImplicitSolver) or not isinstance(
-        controller, (diffrax.ConstantStepSize, diffrax.StepTo)
+        controller, (diffrax.ConstantStepSize, diffrax.StepTo, _Grid)
     ):
         return solver
     finder = solver.root_finder
@@ -284,7 +343,7 @@ def _rollout(
     else:
         term = diffrax.ODETerm(vector_field(scene, state0.d))
         y0 = state0
-    if isinstance(controller, diffrax.StepTo):
+    if isinstance(controller, _Grid):
         # Save every k-th step itself: exact values, no interpolation.
         rows = diffrax.SubSaveAt(t0=True, steps=save_every, t1=True)
     else:
@@ -309,39 +368,32 @@ def _rollout(
     )
     (ts, ts_end), (ys, _) = sol.ts, sol.ys
     q, v = ys if isinstance(ys, tuple) else (ys.q, ys.v)
-    result = sol.result
-    code = jnp.where(
-        result == diffrax.RESULTS.successful,
-        OK,
-        jnp.where(
-            result == diffrax.RESULTS.event_occurred,
-            NONFINITE,
-            jnp.where(
-                result == diffrax.RESULTS.max_steps_reached, MAX_STEPS, SOLVER_FAILED
-            ),
-        ),
-    )
+    code = _code(sol.result)
     status = Status(code=code, t=ts_end[0], steps=sol.stats["num_steps"])
     return Trajectory(ts[:n_save], q[:n_save], v[:n_save], status)
 
 
-def _message(status: Status, dt: float) -> str:
-    t, steps, code = float(status.t), int(status.steps), int(status.code)
-    what = {
-        NONFINITE: f"the state became non-finite (NaN, inf or beyond the "
-        f"dtype's max**(1/3)) at t = {t:.6g} "
-        f"(step {steps}): the integration blew up. Try a smaller dt than {dt:g} or "
-        "an implicit solver such as diffrax.Kvaerno5()",
-        MAX_STEPS: f"the solver took max_steps = {steps} steps and stopped at "
-        f"t = {t:.6g} before t1; raise max_steps or loosen the tolerances",
-        SOLVER_FAILED: f"the ODE solver failed at t = {t:.6g} (step {steps}): the "
-        "step size collapsed or a nonlinear solve did not converge; try a smaller "
-        "dt, looser tolerances or an implicit solver",
-    }[code]
-    return (
-        f"particlejax.simulate: {what}. Pass throw=False to keep the trajectory up "
-        "to the failure (trajectory.completed())."
+# diffrax's outcomes as ours; any other is a failure of the solver.
+_OUTCOME_OF = (
+    (diffrax.RESULTS.successful, OK),
+    (diffrax.RESULTS.event_occurred, NONFINITE),  # the non-finite event
+    (diffrax.RESULTS.max_steps_reached, MAX_STEPS),
+)
+
+
+def _code(result) -> jax.Array:
+    """Status.code of a diffrax result, shape ()."""
+    return jnp.select(
+        [result == r for r, _ in _OUTCOME_OF],
+        [jnp.asarray(code) for _, code in _OUTCOME_OF],
+        jnp.asarray(SOLVER_FAILED),
     )
+
+
+_KEEP = (
+    "Pass throw=False to keep the trajectory up to the failure "
+    "(trajectory.completed())."
+)
 
 
 class _Plan(eqx.Module):
@@ -431,6 +483,7 @@ def _plan(
             raise ValueError(f"{name}: must be finite, got {a}")
     state0 = _check_on_manifold(scene, state0, manifold_tol, t0)
     solver = RK4() if solver is None else solver
+    _check_driven(scene, solver)
     if isinstance(solver, diffrax.SemiImplicitEuler):
         _check_separable(scene, state0)
     controller = stepsize_controller
@@ -447,7 +500,7 @@ def _plan(
         else:
             ts = time_grid(t0, t1, dt)
         steps = len(ts) - 1
-        controller = diffrax.StepTo(time(ts))
+        controller = _Grid(time(ts))
         max_steps = steps if max_steps is None else max_steps
         n_save = 1 + math.ceil(min(steps, max_steps) / save_every)
         times = (time(t0), time(t1), None)
@@ -560,13 +613,17 @@ def simulate(
     status = traj.status
     if _checks.concrete(status.code):
         if status.code.ndim == 0 and int(status.code) != OK:
-            raise SimulationError(_message(status, dt))
+            raise SimulationError(f"{status.describe(dt)}. {_KEEP}")
         return traj
-    return eqx.error_if(
+    # Inside a trace the time is not known, the outcome is: its own message.
+    return eqx.branched_error_if(
         traj,
         status.code != OK,
-        "particlejax.simulate: the rollout failed (the state became non-finite or "
-        "the solver stopped early); a smaller dt or an implicit solver such as "
-        "diffrax.Kvaerno5() may help. Call with throw=False to get the time, the "
-        "reason and the trajectory up to the failure.",
+        status.code,
+        [
+            f"particlejax.simulate: {reason}; a smaller dt or an implicit solver "
+            "such as diffrax.Kvaerno5() may help. Call with throw=False to get the "
+            "time and the trajectory up to the failure."
+            for reason in REASONS.values()
+        ],
     )

@@ -238,6 +238,13 @@ def test_continued_run_equals_one_run_and_start_check_reads_t0():
         pj.simulate(scene, first.state(-1), 1.52, 1e-3, t0=0.52)
 
 
+def test_position_level_integrators_refuse_driven_constraints():
+    scene, s0 = pj.scenes.kapitza()
+    for solver in (pj.RATTLE(), pj.FastProjection()):
+        with pytest.raises(ValueError, match="driven"):
+            pj.simulate(scene, s0, 0.01, 1e-3, solver=solver)
+
+
 def test_start_check_refuses_a_state_not_moving_with_the_drive():
     path = lambda t: jnp.stack([jnp.sin(3 * t), jnp.zeros_like(t)])
     scene = pj.Scene(jnp.array([1.0]), [], [pj.Pin([0], path)])
