@@ -29,6 +29,8 @@ _EXPORTS = {
     "Pin": "constraints",
     "Rod": "constraints",
     "Rows": "constraints",
+    "drive_power": "diagnostics",
+    "drive_work": "diagnostics",
     "energy": "diagnostics",
     "kinetic_energy": "diagnostics",
     "potential_energy": "diagnostics",
@@ -37,6 +39,7 @@ _EXPORTS = {
     "acceleration": "dynamics",
     "applied_force": "dynamics",
     "constraint_force": "dynamics",
+    "constraint_multipliers": "dynamics",
     "solve_info": "dynamics",
     "vector_field": "dynamics",
     "ensemble": "ensemble",
@@ -48,6 +51,7 @@ _EXPORTS = {
     "NBodyGravity": "forces",
     "Potential": "forces",
     "Springs": "forces",
+    "Tether": "forces",
     "RK4": "integrate",
     "SimulationError": "integrate",
     "simulate": "integrate",
@@ -114,6 +118,8 @@ if TYPE_CHECKING:  # the same names, for type checkers and editors
         Rows,
     )
     from .diagnostics import (
+        drive_power,
+        drive_work,
         energy,
         kinetic_energy,
         potential_energy,
@@ -124,6 +130,7 @@ if TYPE_CHECKING:  # the same names, for type checkers and editors
         acceleration,
         applied_force,
         constraint_force,
+        constraint_multipliers,
         solve_info,
         vector_field,
     )
@@ -137,6 +144,7 @@ if TYPE_CHECKING:  # the same names, for type checkers and editors
         NBodyGravity,
         Potential,
         Springs,
+        Tether,
     )
     from .integrate import RK4, SimulationError, simulate
     from .integrators import RATTLE, FastProjection

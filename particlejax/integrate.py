@@ -23,7 +23,7 @@ import numpy as np
 import optimistix as optx
 
 from . import _checks
-from .dynamics import applied_force, vector_field
+from .dynamics import applied_force, trajectory_multipliers, vector_field
 from .multipliers import linearize
 from .scene import Scene
 from .state import (
@@ -200,9 +200,10 @@ def _manifold_tolerance(q, v):
 
 
 @eqx.filter_jit
-def _violation(scene: Scene, state: State, tol):
-    """(max |C|, max |J v|, their tolerances, whether either is exceeded)."""
-    jac = linearize(scene.constraints, state.q, state.v)
+def _violation(scene: Scene, state: State, tol, t0):
+    """(max |C|, max |dC/dt|, their tolerances, whether either is exceeded), at the
+    start time t0 (which driven constraints read)."""
+    jac = linearize(scene.constraints, state.q, state.v, t0)
     c = jnp.max(jnp.abs(jac.C), initial=0.0)
     cdot = jnp.max(jnp.abs(jac.Cdot), initial=0.0)
     tol_c, tol_cdot = (
@@ -211,11 +212,12 @@ def _violation(scene: Scene, state: State, tol):
     return c, cdot, tol_c, tol_cdot, (c > tol_c) | (cdot > tol_cdot)
 
 
-def _check_on_manifold(scene: Scene, state: State, tol):
-    """Refuse a state off C = 0 or J v = 0, pointing to pj.project."""
+def _check_on_manifold(scene: Scene, state: State, tol, t0=0.0):
+    """Refuse a state off C = 0 or dC/dt = 0 at t0, pointing to pj.project."""
     if not scene.constraints:
         return state
-    c, cdot, tol_c, tol_cdot, bad = _violation(scene, state, tol)
+    t0 = jnp.asarray(t0, state.q.dtype)
+    c, cdot, tol_c, tol_cdot, bad = _violation(scene, state, tol, t0)
     hint = (
         "the initial state is off the constraint manifold (|C| or |J v| above "
         "tolerance); call pj.project(scene, state) first, or pass a larger manifold_tol"
@@ -249,6 +251,20 @@ def _warn_if_geometry_is_traced(scene: Scene, state: State) -> None:
             "pj.scenes.chain(n, length=L) does) or pj.project the state inside the "
             "differentiated function",
             stacklevel=4,
+        )
+
+
+def _check_driven(scene: Scene, solver) -> None:
+    """The position-level integrators project onto C(q) = 0: refuse C(t, q)."""
+    from .integrators import RATTLE, FastProjection
+
+    if isinstance(solver, (RATTLE, FastProjection)) and any(
+        c.depends_on_time for c in scene.constraints
+    ):
+        raise ValueError(
+            f"solver: pj.{type(solver).__name__}() projects onto constraints fixed "
+            "in time, C(q) = 0, and this scene has a driven one, C(t, q); use "
+            "pj.RK4() or another diffrax solver"
         )
 
 
@@ -448,9 +464,9 @@ def _plan(
     functions built on it."""
     if not isinstance(scene, Scene):
         raise TypeError(f"scene: expected a pj.Scene, got {type(scene).__name__}")
-    scene.check_state(state0)
-    scene = scene.resolved(state0.d)
     t0 = _number("t0", t0, positive=False)
+    scene.check_state(state0, t0)
+    scene = scene.resolved(state0.d)
     t1 = _number("t1", t1, positive=False)
     dt = _number("dt", dt)
     if t1 <= t0:
@@ -466,8 +482,9 @@ def _plan(
         a = _checks.values(x)
         if a is not None and not np.all(np.isfinite(a)):
             raise ValueError(f"{name}: must be finite, got {a}")
-    state0 = _check_on_manifold(scene, state0, manifold_tol)
+    state0 = _check_on_manifold(scene, state0, manifold_tol, t0)
     solver = RK4() if solver is None else solver
+    _check_driven(scene, solver)
     if isinstance(solver, diffrax.SemiImplicitEuler):
         _check_separable(scene, state0)
     controller = stepsize_controller
@@ -513,6 +530,7 @@ def simulate(
     progress: bool = False,
     adjoint: diffrax.AbstractAdjoint | None = None,
     manifold_tol: float | None = None,
+    save_multipliers: bool = False,
     **diffrax_options,
 ) -> Trajectory:
     """Integrate `scene` from `state0` over [t0, t1].
@@ -540,13 +558,21 @@ def simulate(
     manifold_tol: the |C| and |J v| above which state0 is refused; default
     MANIFOLD_RTOL (1e-3) of the positions' extent and of the speed scale, so the
     last state of a run (`trajectory.state(-1)`) is a legal start while a state
-    really off C = 0 is refused; `math.inf` turns the check off.
+    really off C = 0 is refused; `math.inf` turns the check off. For a driven
+    scene the check reads the constraints at t0, so a continued run passes t0.
+    save_multipliers: also record `pj.constraint_multipliers` at every saved row,
+    as `trajectory.multipliers` (a tuple per constraint block, each with a leading
+    axis T); else it is None.
     diffrax_options: passed on to `diffrax.diffeqsolve`.
 
     Returns a `pj.Trajectory` with t (T,), q and v (T, n, d). Usable inside
     `jax.jit`, `jax.vmap` and `jax.grad` (t0, t1, dt, save_every are then Python
     numbers closed over, since they fix the trajectory's length).
     """
+    if not isinstance(save_multipliers, bool):
+        raise TypeError(
+            f"save_multipliers: expected True or False, got {save_multipliers!r}"
+        )
     plan = _plan(
         scene,
         state0,
@@ -576,6 +602,13 @@ def simulate(
         meter,
         diffrax_options,
     )
+    if save_multipliers:
+        traj = eqx.tree_at(
+            lambda tr: tr.multipliers,
+            traj,
+            trajectory_multipliers(plan.scene, traj),
+            is_leaf=lambda x: x is None,
+        )
     if not throw:
         return traj
     status = traj.status
