@@ -50,6 +50,8 @@ SCENES = {
     "tinkertoy": ("a rigid triangle of rods hung by a rod", 6.0, 1e-3, 0),
     "jelly": ("a block of springs bouncing on a floor", 3.0, 1e-3, 0),
     "nbody": ("a small gravitating cluster", 6.0, 1e-3, 40),
+    "hoop": ("a bead on a spinning hoop (a driven constraint, 3D)", 6.0, 1e-3, 40),
+    "kapitza": ("a pendulum held upright by a shaken pivot (driven)", 4.0, 2e-4, 0),
 }
 
 # name: (diffrax class, adaptive step size?)
@@ -732,13 +734,20 @@ def run(args, clock: _Clock | None = None) -> int:
     clock.phase("simulate", start)
     drift = float(np.max(np.abs(e - e[0])))
     relative = f" ({drift / peak:.1e} of the peak kinetic energy)" if peak > 0 else ""
+    driven = any(b.depends_on_time for b in scene.forces + scene.constraints)
+    energy_words = f"energy drift {drift:.2e}{relative}"
+    if driven:  # the drive does work: a change of energy is no drift
+        energy_words = (
+            f"energy change {float(e[-1] - e[0]):.2e} (a driven scene: the drive "
+            "does work, see pj.drive_work)"
+        )
     taken = int(traj.status.steps)
     how = args.solver
     if scene.constraints:
         how += f", multipliers {type(scene.resolved(state0.d).multipliers).__name__}"
     summary = (
         f"{args.scene}: {taken} steps ({how}), "
-        f"{t1:g} s simulated, max |C| {c:.2e}, energy drift {drift:.2e}{relative}"
+        f"{t1:g} s simulated, max |C| {c:.2e}, {energy_words}"
     )
     if out is not None:
         start = time.perf_counter()

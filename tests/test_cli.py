@@ -494,3 +494,11 @@ def test_the_summary_accounts_for_the_wall_time(tmp_path, capsys):
     wall, *parts = map(float, match.groups())
     assert sum(parts) == pytest.approx(wall, abs=0.03)
     assert all(p >= 0 for p in parts[:-1]) and abs(parts[-1]) < 0.5 * wall
+
+
+def test_a_driven_scene_reports_energy_change_not_drift(capsys):
+    """The drive does work on a driven scene: its energy change is no drift."""
+    assert cli.main(["run", "kapitza", "--t1", "0.01", "--no-movie"]) == 0
+    summary = capsys.readouterr().out
+    assert "energy change" in summary and "drive does work" in summary
+    assert "energy drift" not in summary
