@@ -30,6 +30,7 @@ SCRIPT = textwrap.dedent(
         "orbit": pj.scenes.orbit, "cloth": lambda: pj.scenes.cloth(12, 12),
         "bead_on_wire": pj.scenes.bead_on_wire, "tinkertoy": pj.scenes.tinkertoy,
         "jelly": lambda: pj.scenes.jelly(3, 3), "nbody": lambda: pj.scenes.nbody(4),
+        "hoop": pj.scenes.hoop, "kapitza": pj.scenes.kapitza,
     }
     for name, make in catalog.items():
         scene, s0 = make()
@@ -55,6 +56,7 @@ SCRIPT = textwrap.dedent(
     batch = pj.State(jnp.stack([h0.q, h0.q]), jnp.stack([h0.v, h0.v + 0.0]))
     qs = jax.vmap(lambda s: pj.simulate(chain, s, 0.01, 1e-3).q[-1])(batch)
     out["vmap chain"] = list(qs.shape)
+    out["solvers"] = sorted(pj.multipliers.solvers())
     print(json.dumps(out))
     """
 )
@@ -73,7 +75,9 @@ def fresh():
 
 def test_every_scene_and_solver_traces_and_agrees_in_a_fresh_process(fresh):
     labels = [k for k in fresh if "/" in k]
-    assert len(labels) == 10 * (1 + len(pj.multipliers.solvers()))
+    # The built-in family, as a fresh process has it (this one may hold more).
+    assert {"auto", "cg", "dense", "tridiagonal"} <= set(fresh["solvers"])
+    assert len(labels) == 12 * (1 + len(fresh["solvers"]))
     assert any(fresh[k][2] for k in labels) and not all(fresh[k][2] for k in labels)
     for label in labels:
         status, detail, chain = fresh[label]

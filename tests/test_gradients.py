@@ -291,8 +291,9 @@ def test_zero_length_save_intervals_are_finite():
     ks = jnp.array([90.0])
     rows = jnp.array([0, 1, 1])
     # save_every equal to the number of steps: the last step's row and t1's row
-    # coincide (kept once); and a horizon far shorter than dt (one step, 1e-12).
-    for kw in (dict(t1=0.1, dt=0.01, save_every=10), dict(t1=1e-12, dt=0.01)):
+    # coincide (kept once); and one step of 1e-12 (a horizon shorter than dt is
+    # refused now: fixed steps are the steps asked for).
+    for kw in (dict(t1=0.1, dt=0.01, save_every=10), dict(t1=1e-12, dt=1e-12)):
         traj = pj.simulate(scene, state0, **kw)
         assert len(traj) == 2, kw
         assert np.all(np.diff(np.asarray(traj.t)) > 0), kw
