@@ -149,6 +149,20 @@ class Constraint(eqx.Module):
             )
 
 
+def _element_rows(C, Cdot, jdotv, index, G) -> Rows:
+    """Rows from per-element results: C, Cdot, jdotv of shape (E, r), index (E, k),
+    G (E, r, k, d); element e's r rows follow one another."""
+    E, r = C.shape
+    k, d = G.shape[-2:]
+    return Rows(
+        C.reshape(E * r),
+        Cdot.reshape(E * r),
+        jdotv.reshape(E * r),
+        jnp.repeat(index, r, axis=0),
+        G.reshape(E * r, k, d),
+    )
+
+
 class LocalConstraint(Constraint):
     """A block of E elements, each touching k particles and giving r rows.
 
@@ -212,15 +226,7 @@ class LocalConstraint(Constraint):
             return C, Cdot, jdotv, jax.jacfwd(f)(x)
 
         C, Cdot, jdotv, G = jax.vmap(element)(q[index], v[index], self.params())
-        E, r = C.shape
-        k, d = G.shape[-2:]
-        return Rows(
-            C.reshape(E * r),
-            Cdot.reshape(E * r),
-            jdotv.reshape(E * r),
-            jnp.repeat(index, r, axis=0),
-            G.reshape(E * r, k, d),
-        )
+        return _element_rows(C, Cdot, jdotv, index, G)
 
     def _linearize_driven(self, q, v, t) -> Rows:
         # The nested jvp runs over the whole block in (t, x): the parameters'
@@ -229,15 +235,7 @@ class LocalConstraint(Constraint):
         block = lambda t, x: jax.vmap(self.local)(x, self.params_at(t))
         C, Cdot, jdotv = _second_total_derivative(block, t, q[index], v[index])
         G = jax.vmap(jax.jacfwd(self.local))(q[index], self.params_at(t))
-        E, r = C.shape
-        k, d = G.shape[-2:]
-        return Rows(
-            C.reshape(E * r),
-            Cdot.reshape(E * r),
-            jdotv.reshape(E * r),
-            jnp.repeat(index, r, axis=0),
-            G.reshape(E * r, k, d),
-        )
+        return _element_rows(C, Cdot, jdotv, index, G)
 
     def check(self, n, d=None):
         _checks.check_range(f"{type(self).__name__}.i", self.particles(), n)
