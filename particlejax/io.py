@@ -224,6 +224,16 @@ def _trajectory_arrays(trajectory: Trajectory) -> tuple[dict, dict[str, np.ndarr
         "dtype": str(q.dtype),
         "status": status,
     }
+    if trajectory.multipliers is not None:
+        lams = [np.asarray(lam) for lam in trajectory.multipliers]
+        for k, lam in enumerate(lams):
+            if lam.ndim < 1 or lam.shape[0] != t.shape[0]:
+                raise ValueError(
+                    f"trajectory: multipliers[{k}] of shape {lam.shape} has no row "
+                    f"per saved time (t {t.shape})"
+                )
+            arrays[f"multipliers.{k}"] = lam
+        meta["multipliers"] = [list(lam.shape) for lam in lams]
     return meta, arrays
 
 
@@ -330,6 +340,7 @@ def _check_status_meta(path, s) -> None:
 
 _FLOATS = ("float32", "float64")
 _SCENE_KEY = re.compile(r"scene\.\d{3,}")
+MAX_BLOCKS = 10_000  # constraint blocks whose multipliers a file may hold
 
 
 def _entries(path, meta) -> dict[str, tuple[tuple, str]]:
@@ -360,6 +371,20 @@ def _entries(path, meta) -> dict[str, tuple[tuple, str]]:
     )
     entries = {"t": (tuple(t), "f"), "q": (tuple(q), "f"), "v": (tuple(v), "f")}
     _check_status_meta(path, meta.get("status"))
+    lams = meta.get("multipliers")
+    _expect(
+        path,
+        lams is None
+        or (
+            isinstance(lams, list)
+            and len(lams) <= MAX_BLOCKS
+            and all(_is_shape(x) and len(x) >= 1 and x[0] == t[0] for x in lams)
+        ),
+        f"multipliers: expected a list of shapes (T, ...) with T = {t[0]}, got "
+        f"{lams!r:.200}",
+    )
+    for k, shape in enumerate(lams or []):
+        entries[f"multipliers.{k}"] = (tuple(shape), "f")
     if meta.get("status") is not None:
         entries.update(
             {
@@ -494,6 +519,13 @@ def _check_arrays(path, meta, arrays) -> None:
         bool(np.all(np.diff(t[:stop]) > 0)) and bool(np.all(t[stop:] == np.inf)),
         "the times t do not increase",
     )
+    for k in range(len(meta.get("multipliers") or [])):
+        lam = arrays[f"multipliers.{k}"]
+        _expect(
+            path,
+            lam.dtype == q.dtype,
+            f"multipliers.{k} has dtype {lam.dtype}, q has {q.dtype}",
+        )
     if "status.code" in arrays:
         code = arrays["status.code"]
         _expect(
@@ -556,9 +588,19 @@ def _status(arrays) -> Status | None:
     )
 
 
+def _multipliers(arrays) -> tuple | None:
+    keys = sorted(
+        (k for k in arrays if k.startswith("multipliers.")),
+        key=lambda k: int(k.split(".")[1]),
+    )
+    return tuple(jnp.asarray(arrays[k]) for k in keys) if keys else None
+
+
 def _trajectory(arrays) -> Trajectory:
     t, q, v = (jnp.asarray(arrays[k]) for k in ("t", "q", "v"))
-    return Trajectory(t, q, v, status=_status(arrays))
+    return Trajectory(
+        t, q, v, status=_status(arrays), multipliers=_multipliers(arrays)
+    )
 
 
 def load(path: PathLike) -> Trajectory:
@@ -787,10 +829,21 @@ def _load_rollout(directory: Path) -> Trajectory:
         t.size == 0 or (t[0] == dtype.type(manifest["t0"]) and np.all(np.diff(t) > 0)),
         "the chunks' times do not increase from t0",
     )
+    lams = [_multipliers(p) for p in parts]
+    _expect(
+        directory,
+        len({None if x is None else len(x) for x in lams}) <= 1,
+        "the chunks do not all hold the same constraint multipliers",
+    )
+    if lams and lams[0] is not None:
+        lams = tuple(jnp.concatenate(blocks) for blocks in zip(*lams))
+    else:
+        lams = None
     return Trajectory(
         jnp.asarray(t),
         jnp.asarray(q),
         jnp.asarray(v),
+        multipliers=lams,
         status=_status_of(manifest["status"]),
     )
 
@@ -1144,7 +1197,10 @@ def _run(directory, manifest, scene, state0, grid, dt, simulate_kwargs) -> dict:
         }
         file = _chunk_name(k)
         meta = {"rollout": manifest["rollout"], "chunk": k, "steps": [a, b]}
-        rows = Trajectory(t[first:], q[first:], v[first:])
+        lams = rows.multipliers
+        if lams is not None:
+            lams = tuple(np.asarray(lam)[first:] for lam in lams)
+        rows = Trajectory(t[first:], q[first:], v[first:], multipliers=lams)
         _save(directory / file, rows, scene if k == 0 else None, **meta)
         done = b
         chunks.append({"file": file, "rows": len(rows), "end_step": b})

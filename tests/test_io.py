@@ -513,3 +513,50 @@ def test_the_rollout_id_counts_functions_and_solver_settings_by_value():
     loose = settings(lambda q, m: jnp.sum(q**2), diffrax.Kvaerno5())
     tight = diffrax.Kvaerno5(root_finder=diffrax.VeryChord(rtol=1e-9, atol=1e-9))
     assert loose["solver"] != settings(lambda q, m: jnp.sum(q**2), tight)["solver"]
+
+
+def _equal_multipliers(a: pj.Trajectory, b: pj.Trajectory):
+    assert a.multipliers is not None and b.multipliers is not None
+    assert len(a.multipliers) == len(b.multipliers)
+    for x, y in zip(a.multipliers, b.multipliers):
+        assert x.dtype == y.dtype and x.shape == y.shape
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+def test_saved_multipliers_survive_a_file(tmp_path, chain):
+    """Rod tensions recorded with save_multipliers=True are stored and read back,
+    in one file and in a streamed rollout (equal to simulate bit for bit)."""
+    scene, state0 = chain
+    kw = dict(save_every=5, save_multipliers=True)
+    traj = pj.simulate(scene, state0, 0.5, DT, **kw)
+    assert traj.multipliers is not None
+    pj.save(tmp_path / "m.npz", traj, scene)
+    back = pj.load(tmp_path / "m.npz")
+    _equal(back, traj)
+    _equal_multipliers(back, traj)
+    pj.simulate_to_file(scene, state0, 0.5, DT, tmp_path / "run", chunk_steps=20, **kw)
+    _equal(pj.load(tmp_path / "run"), traj)
+    _equal_multipliers(pj.load(tmp_path / "run"), traj)
+    # A file without multipliers reads back without them.
+    pj.save(tmp_path / "plain.npz", pj.simulate(scene, state0, 0.1, DT))
+    assert pj.load(tmp_path / "plain.npz").multipliers is None
+
+
+def test_multipliers_of_the_wrong_length_are_refused(tmp_path, chain):
+    scene, state0 = chain
+    traj = pj.simulate(scene, state0, 0.1, DT, save_multipliers=True)
+    short = eqx.tree_at(
+        lambda tr: tr.multipliers, traj, tuple(x[:-1] for x in traj.multipliers)
+    )
+    with pytest.raises(ValueError, match="multipliers"):
+        pj.save(tmp_path / "x.npz", short)
+    # A file whose metadata declares multipliers of another length than t.
+    pj.save(tmp_path / "m.npz", traj)
+    with np.load(tmp_path / "m.npz") as z:
+        arrays = dict(z)
+    meta = json.loads(arrays["meta"].tobytes())
+    meta["multipliers"][0][0] += 1
+    arrays["meta"] = np.frombuffer(json.dumps(meta).encode(), np.uint8)
+    np.savez(tmp_path / "bad.npz", **arrays)
+    with pytest.raises(pj.FileError, match="multipliers"):
+        pj.load(tmp_path / "bad.npz")
