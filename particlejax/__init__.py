@@ -73,6 +73,7 @@ _EXPORTS = {
     "State": "state",
     "Status": "state",
     "Trajectory": "state",
+    "view": "view",
 }
 _SUBMODULES = ("plot", "scenes")
 
@@ -161,3 +162,4 @@ if TYPE_CHECKING:  # the same names, for type checkers and editors
     )
     from .scene import Scene
     from .state import State, Status, Trajectory
+    from .view import view

@@ -327,29 +327,157 @@ def diagnostics(scene: Scene, traj: Trajectory) -> Figure:
     return fig
 
 
-# matplotlib's player takes its button icons from Font Awesome on a CDN; these
-# characters (with U+FE0E: text, not emoji) need nothing from the network.
-_ICONS = {
-    "fa fa-minus": "&#8722;",
-    "fa fa-fast-backward": "&#9664;&#xFE0E;&#9664;&#xFE0E;",
-    "fa fa-step-backward": "|&#9664;&#xFE0E;",
-    "fa fa-play fa-flip-horizontal": "&#9664;&#xFE0E;",
-    "fa fa-pause": "&#10074;&#10074;",
-    "fa fa-play": "&#9654;&#xFE0E;",
-    "fa fa-step-forward": "&#9654;&#xFE0E;|",
-    "fa fa-fast-forward": "&#9654;&#xFE0E;&#9654;&#xFE0E;",
-    "fa fa-plus": "+",
-}
+WEB = Path(__file__).parent / "web"  # the JavaScript of the player and the view
 
 
-def _self_contained(html: str) -> str:
-    """matplotlib's JavaScript player without its stylesheet link to the network:
-    the buttons get plain characters, so the file plays offline."""
-    html = re.sub(r"<link[^>]*font-awesome[^>]*>", "", html)
-    return re.sub(
-        r'<i class="(fa [^"]*)"></i>',
-        lambda m: _ICONS.get(m.group(1), m.group(1).split("-")[-1]),
-        html,
+def web_script(*names: str) -> str:
+    """The text of particlejax/web/NAME.js files, joined: the drawing code the HTML
+    player and the live view share."""
+    return "\n".join((WEB / f"{name}.js").read_text() for name in names)
+
+
+def _static_pins(scene: Scene) -> np.ndarray:
+    """Pin points fixed in time, shape (p, d) (moving pins are drawn where their
+    particle is)."""
+    pins = [
+        np.asarray(c.at, dtype=float).reshape(-1, np.shape(c.at)[-1])
+        for c in scene.constraints
+        if isinstance(c, Pin) and not c.depends_on_time
+    ]
+    return np.concatenate(pins) if pins else np.zeros((0, 2))
+
+
+def _pairs(blocks) -> list[list[int]]:
+    """[[i...], [j...]] of the rods or springs of `blocks`."""
+    i = [int(x) for b in blocks for x in np.asarray(b.i)]
+    j = [int(x) for b in blocks for x in np.asarray(b.j)]
+    return [i, j]
+
+
+def _wires(scene: Scene, limits) -> list:
+    """The 2D OnSurface wires as polylines [[[x, y]...]...]: the zero set of phi."""
+    from contourpy import contour_generator
+
+    (x0, x1), (y0, y1) = limits
+    x, y = np.meshgrid(np.linspace(x0, x1, 200), np.linspace(y0, y1, 200))
+    lines = []
+    for c in scene.constraints:
+        if isinstance(c, OnSurface):
+            grid = jnp.asarray(np.stack([x, y], -1))
+            values = np.asarray(jax.vmap(jax.vmap(c.phi))(grid), dtype=float)
+            for line in contour_generator(x, y, values).lines(0.0):
+                lines.append(np.round(line, 4).tolist())
+    return lines
+
+
+def geometry(scene: Scene, q, view=None, *, zigzag: bool | None = None) -> dict:
+    """What the HTML player and the live view draw, as JSON-ready lists.
+
+    q: every position to keep in the picture, shape (..., n, d). The square shown
+    is centred on `center` (shape (d,)) and reaches `half` (a length) to each side;
+    in 3D it holds the points from every direction, so the camera can turn.
+    Returns d, fixed (n,), size (n,) dot radii in pixels, rods and springs
+    [[i...], [j...]], pins (p, d), circles [[cx, cy, r]...], floors, wires,
+    center, half, view (azimuth, elevation) and zigzag.
+    """
+    q = np.asarray(q, dtype=float)
+    d = q.shape[-1]
+    points = q.reshape(-1, d)
+    points = points[np.all(np.isfinite(points), axis=-1)]
+    pins = _static_pins(scene) if d == 3 else None
+    view = tuple(float(a) for a in (VIEW if view is None else view))
+    if d == 2:
+        (x0, x1), (y0, y1) = limits = _limits(scene, points, None)
+        center, half = [(x0 + x1) / 2, (y0 + y1) / 2], (x1 - x0) / 2
+    else:
+        everything = np.concatenate([points, pins]) if len(pins) else points
+        lo, hi = everything.min(axis=0), everything.max(axis=0)
+        mid = (lo + hi) / 2
+        reach = float(np.max(np.linalg.norm(everything - mid, axis=-1)))
+        center, half = mid.tolist(), 1.1 * reach + 0.05
+    mass = np.asarray(scene.mass)
+    fixed = ~np.isfinite(mass)
+    free = mass[~fixed]
+    # matplotlib's marker areas (draw's), as radii in pixels
+    base = max(8.0, 90.0 / np.sqrt(max(free.size, 1)))
+    ref = np.median(free) if free.size else 1.0
+    area = np.clip(base * np.where(fixed, ref, mass) / ref, 4.0, 400.0)
+    springs = [f for f in scene.forces if isinstance(f, Springs)]
+    count = sum(int(f.i.shape[0]) for f in springs)
+    circles = [
+        [float(a), float(b), float(r)]
+        for c in scene.constraints
+        if isinstance(c, OnCircle) and d == 2
+        for (a, b), r in zip(np.asarray(c.center), np.asarray(c.radius), strict=True)
+    ]
+    return {
+        "d": d,
+        "fixed": fixed.tolist(),
+        "size": np.round(np.clip(0.75 * np.sqrt(area), 1.5, 14.0), 2).tolist(),
+        "rods": _pairs([c for c in scene.constraints if isinstance(c, Rod)]),
+        "springs": _pairs(springs),
+        "pins": (_static_pins(scene) if pins is None else pins).tolist(),
+        "circles": circles,
+        "floors": _floors(scene) if d == 2 else [],
+        "wires": _wires(scene, limits) if d == 2 else [],
+        "center": [float(c) for c in center],
+        "half": float(half),
+        "view": list(view),
+        "zigzag": bool(count <= ZIGZAG_MAX if zigzag is None else zigzag),
+    }
+
+
+def _floats(x) -> str:
+    """Base64 of x as little-endian float32 (what render.js's pjFloats reads)."""
+    import base64
+
+    return base64.b64encode(np.asarray(x, dtype="<f4").tobytes()).decode("ascii")
+
+
+def _curve_rows(count: int, limit: int = 1000) -> np.ndarray:
+    return np.unique(np.linspace(0, count - 1, min(count, limit)).round().astype(int))
+
+
+def player_html(scene: Scene, traj: Trajectory, rows, *, speed, trail, view, zigzag,
+                width: int, page: bool) -> str:
+    """The HTML player of `animate`: the frames `rows` of traj, the curves of every
+    row (at most a thousand), the drawing code inlined. page: a whole document
+    (else a fragment for a notebook's output)."""
+    import json
+    import uuid
+
+    q = np.asarray(traj.q)
+    t = np.asarray(traj.t, dtype=float)
+    curve = _curve_rows(len(t))
+    sub = Trajectory(traj.t[curve], traj.q[curve], traj.v[curve])
+    e = np.asarray(_energy(scene, sub), dtype=float)
+    c = np.asarray(_violation(scene, sub)[0], dtype=float) if scene.constraints else None
+    finite = lambda x: [float(v) if np.isfinite(v) else None for v in x]
+    data = {
+        "geometry": geometry(scene, q[rows], view, zigzag=zigzag),
+        "t": np.round(t[rows], 9).tolist(),
+        "q": _floats(q[rows]),
+        "curves": {
+            "t": t[curve].tolist(),
+            "energy": finite(e),
+            "violation": None if c is None else finite(c),
+        },
+        "speed": float(speed),
+        "trail": int(trail),
+        "width": int(width),
+    }
+    uid = f"pj-player-{uuid.uuid4().hex[:8]}"
+    text = json.dumps(data, separators=(",", ":")).replace("</", "<\\/")
+    script = (
+        f"<div id=\"{uid}\" class=\"pj-player\"></div>\n<script>\n(function () {{\n"
+        f"{web_script('render', 'player')}\n"
+        f"pjPlayer(document.getElementById(\"{uid}\"), {text});\n}})();\n</script>\n"
+    )
+    if not page:
+        return script
+    return (
+        "<!DOCTYPE html>\n<html>\n<head>\n<meta charset=\"utf-8\">\n"
+        "<title>particlejax</title>\n</head>\n<body>\n" + script + "</body>\n</html>\n"
     )
 
 
@@ -397,12 +525,16 @@ def animate(
     showing `speed` seconds of simulated time (see `frame_indices`).
 
     path: where to write; the suffix picks the format: ".gif" (Pillow), ".mp4"
-    (needs ffmpeg on the PATH) or ".html" (a self-contained JavaScript player: the
-    frames and the player in one file, nothing loaded from the network).
-    path=None returns the HTML player for a notebook (an IPython HTML object when
+    (needs ffmpeg on the PATH) or ".html": a self-contained player, one file with
+    the positions and its scripts inlined, nothing loaded from the network. It
+    draws in the browser: play / pause, a scrubber, a speed menu, the energy drift
+    and the constraint violation under the scene with a cursor at the shown frame,
+    and in 3D the camera turns when the scene is dragged.
+    path=None returns that player for a notebook (an IPython HTML object when
     IPython is there, else the HTML string).
     trail: draw each particle's path over the last `trail` frames.
-    view, zigzag, size: as in `draw`. dpi: pixels per inch of the movie.
+    view, zigzag: as in `draw`. size, dpi: the movie's size in inches and pixels
+    per inch (the player's width is size[0] * dpi pixels).
     Returns the path written (a Path), or the HTML.
     """
     traj = _times(traj)
@@ -414,6 +546,27 @@ def animate(
             f"path: the suffix picks the format, one of {', '.join(FORMATS)}; "
             f"got {str(path)!r}"
         )
+    rows = frame_indices(traj.t, fps, speed, max_frames)
+    if suffix is None or suffix == ".html":
+        html = player_html(
+            scene,
+            traj,
+            rows,
+            speed=speed,
+            trail=trail,
+            view=view,
+            zigzag=zigzag,
+            width=int(round(size[0] * dpi)),
+            page=suffix == ".html",
+        )
+        if suffix == ".html":
+            Path(path).write_text(html)
+            return Path(path)
+        try:
+            from IPython.display import HTML
+        except ImportError:
+            return html
+        return HTML(html)
     plt = _pyplot()
     from matplotlib import animation
 
@@ -422,7 +575,6 @@ def animate(
             "path: writing .mp4 needs ffmpeg on the PATH, and it is not there; "
             "write a .gif or .html instead"
         )
-    rows = frame_indices(traj.t, fps, speed, max_frames)
     t = np.asarray(traj.t)
     q = np.asarray(traj.q)
     fig, ax = plt.subplots(figsize=size, dpi=dpi)
@@ -447,16 +599,6 @@ def animate(
         fig, frame, frames=len(rows), interval=1000.0 / rate, blit=False
     )
     try:
-        if suffix is None or suffix == ".html":
-            html = _self_contained(movie.to_jshtml(fps=rate, default_mode="loop"))
-            if suffix == ".html":
-                Path(path).write_text(html)
-                return Path(path)
-            try:
-                from IPython.display import HTML
-            except ImportError:
-                return html
-            return HTML(html)
         writer = (
             animation.PillowWriter(fps=rate)
             if suffix == ".gif"
