@@ -80,8 +80,9 @@ function pjView({ model, el }) {
   // held particle facing the camera.
   function pointer(e) {
     const r = canvas.getBoundingClientRect();
-    const x = ((e.clientX - r.left) * canvas.width) / r.width;
-    const y = ((e.clientY - r.top) * canvas.height) / r.height;
+    // inside the border: the canvas' own pixels
+    const x = ((e.clientX - r.left - canvas.clientLeft) * canvas.width) / canvas.clientWidth;
+    const y = ((e.clientY - r.top - canvas.clientTop) * canvas.height) / canvas.clientHeight;
     return [x, y];
   }
   function world(x, y) {
