@@ -356,7 +356,7 @@ def _pairs(blocks) -> list[list[int]]:
 
 def _wires(scene: Scene, limits) -> list:
     """The 2D OnSurface wires as polylines [[[x, y]...]...]: the zero set of phi."""
-    from contourpy import contour_generator
+    from matplotlib.figure import Figure
 
     (x0, x1), (y0, y1) = limits
     x, y = np.meshgrid(np.linspace(x0, x1, 200), np.linspace(y0, y1, 200))
@@ -365,8 +365,8 @@ def _wires(scene: Scene, limits) -> list:
         if isinstance(c, OnSurface):
             grid = jnp.asarray(np.stack([x, y], -1))
             values = np.asarray(jax.vmap(jax.vmap(c.phi))(grid), dtype=float)
-            for line in contour_generator(x, y, values).lines(0.0):
-                lines.append(np.round(line, 4).tolist())
+            found = Figure().add_subplot().contour(x, y, values, levels=[0.0])
+            lines += [np.round(line, 4).tolist() for line in found.allsegs[0]]
     return lines
 
 

@@ -221,14 +221,26 @@ def test_diagnostics_draw_only_what_the_scene_has():
     assert titles == ["energy drift", "constraint violation"]
 
 
-def test_the_html_movie_loads_nothing_from_the_network(tmp_path):
+def test_the_html_player_loads_nothing_from_the_network(tmp_path):
+    import base64
+    import json
     import re
 
     scene, traj = swinging(T=21, t1=1.0)
     path = plot.animate(scene, traj, tmp_path / "swing.html", fps=5, dpi=30)
     notebook = plot.animate(scene, traj, fps=5, dpi=30)
+    rows = plot.frame_indices(traj.t, 5.0)
     for text in (path.read_text(), getattr(notebook, "data", notebook)):
         assert not re.search(r"(https?:)?//[\w.-]+\.\w+/", text.replace("\\/", "/"))
-        assert "<link" not in text and 'class="fa' not in text
-        assert 'title="Play"' in text and "&#9654;" in text  # the buttons remain
-        assert text.count("data:image/png;base64") >= 2  # the frames, inline
+        assert "<link" not in text and "src=" not in text and "import(" not in text
+        assert text.count("function pjPlayer(") == 1  # the scripts, inlined
+        assert "function pjDraw(" in text
+        # the frames' positions are in the file, as float32
+        found = re.search(r"pjPlayer\(document[^,]*, (\{.*\})\);", text)
+        data = json.loads(found[1])
+        q = np.frombuffer(base64.b64decode(data["q"]), "<f4")
+        np.testing.assert_allclose(
+            q.reshape(len(rows), 2, 2), np.asarray(traj.q)[rows], atol=1e-6
+        )
+        np.testing.assert_allclose(data["t"], np.asarray(traj.t)[rows])
+        assert len(data["curves"]["energy"]) == len(traj.t)

@@ -63,7 +63,8 @@ function pjPlayer(root, data) {
     c.fillStyle = "#555555";
     c.font = "10px sans-serif";
     c.fillText(label, left + 4, top + 12);
-    const fmt = (v) => (log ? "1e" + v.toFixed(1) : v.toPrecision(2));
+    const fmt = (v) =>
+      log ? "1e" + v.toFixed(1) : v !== 0 && Math.abs(v) < 0.01 ? v.toExponential(1) : v.toPrecision(2);
     c.fillText(fmt(hi), 2, top + 10);
     c.fillText(fmt(lo), 2, top + height - 4);
   }
