@@ -58,8 +58,13 @@ def _slider(name, spec, scene: Scene):
     """(selector, kind, lo, hi, value): kind "value" sets every entry of the leaf
     to the slider's value; "scale" (a leaf whose entries differ, a gravity vector)
     multiplies the leaf as given by it."""
-    where, bounds = (spec, None) if callable(spec) else (spec[0], spec[1:])
-    if not callable(where) or (bounds is not None and len(bounds) != 2):
+    if callable(spec):
+        where, bounds = spec, None
+    elif isinstance(spec, tuple) and len(spec) == 3:
+        where, bounds = spec[0], spec[1:]
+    else:
+        where, bounds = None, None
+    if not callable(where):
         raise ValueError(
             f"params[{name!r}]: expected a function selecting a leaf of the scene, "
             f"lambda s: s.forces[0].ks, or (function, low, high); got {spec!r}"
@@ -109,21 +114,23 @@ def _reach(scene: Scene, state0: State) -> np.ndarray:
 def _advance(live: Scene, scene: Scene, solver, y: State, t0, dt, steps):
     """`steps` steps of dt from (t0, y) under `live` (the scene and the drag's
     tether); returns (state, t, max |C|, energy, finite) with the readouts taken
-    on `scene`, the user's own."""
+    on `scene`, the user's own; ok: every step succeeded and the state is
+    finite."""
     term = diffrax.ODETerm(vector_field(live, y.d))
 
-    def body(k, y):
+    def body(k, carry):
+        y, ok = carry
         t = t0 + k * dt
         s = solver.init(term, t, t + dt, y, None)
-        y1, _, _, _, _ = solver.step(term, t, t + dt, y, None, s, False)
-        return y1
+        y1, _, _, _, result = solver.step(term, t, t + dt, y, None, s, False)
+        return y1, ok & (result == diffrax.RESULTS.successful)
 
-    y = jax.lax.fori_loop(0, steps, body, y)
+    y, ok = jax.lax.fori_loop(0, steps, body, (y, jnp.asarray(True)))
     t = t0 + steps * dt
     c = _violation(scene, y, t)[0]
     e = _energy(scene, y, t)
-    finite = jnp.all(jnp.isfinite(y.q)) & jnp.all(jnp.isfinite(y.v))
-    return y, t, c, e, finite
+    ok = ok & jnp.all(jnp.isfinite(y.q)) & jnp.all(jnp.isfinite(y.v))
+    return y, t, c, e, ok
 
 
 @functools.cache
@@ -418,8 +425,9 @@ class _Core:
             with self.lock:
                 self.running = False
             message = (
-                f"the simulation blew up between t = {t0:.4g} and {t0 + span:.4g}: "
-                "try a smaller dt, or another solver (solver=...)"
+                f"the step failed between t = {t0:.4g} and {t0 + span:.4g} (the "
+                "state left the finite numbers, or the solver's projection did not "
+                "converge): try a smaller dt, or another solver (solver=...)"
             )
             if self.widget is not None:
                 self.widget.running = False
@@ -435,7 +443,8 @@ class _Core:
         if self.widget is None:
             return
         with self.lock:
-            q = np.asarray(self.state.q, dtype="<f4")
+            with np.errstate(over="ignore"):  # a state running away: inf is fine
+                q = np.asarray(self.state.q, dtype="<f4")
             c, e = self.readouts
             message = {
                 "type": "frame",

@@ -1,0 +1,127 @@
+"""The live view's frame rate: frames per second that `pj.view` delivers to a
+browser (headless Chromium, `particlejax.bench.browser`), and where the time of
+a frame goes.
+
+    python -m particlejax.bench.view [--seconds S] [--only NAME ...] [--out FILE]
+        [--screenshot PNG]
+
+For each case (a scene, its step dt and solver) it opens a view at 30 frames a
+second of real time (speed 1: each frame advances 1/30 s of simulated time),
+plays it for S seconds and counts the frames the page acknowledged; separately
+it times the kernel's frame (the compiled call of round(1 / (30 dt)) steps) in
+the calling thread. A case the machine cannot keep up with delivers fewer than
+30 frames a second and its simulated time runs slower than real time.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+
+FPS = 30.0
+
+
+def cases():
+    """name -> (make the scene, dt, make the solver)."""
+    import particlejax as pj
+
+    def fast(size):  # a rod strain of 5e-4, as particlejax.bench.large_steps
+        return lambda: pj.FastProjection(tol=5e-4 / (size - 1), max_iters=200)
+
+    return {
+        "chain8-rk4": (lambda: pj.scenes.chain(8), 1e-3, pj.RK4),
+        "cloth10-rk4": (lambda: pj.scenes.cloth(10, 10), 2e-3, pj.RK4),
+        "cloth10-fastproj": (lambda: pj.scenes.cloth(10, 10), 1 / 60, fast(10)),
+        "cloth32-rk4": (lambda: pj.scenes.cloth(32, 32), 1e-3, pj.RK4),
+        "cloth32-fastproj": (lambda: pj.scenes.cloth(32, 32), 1 / 60, fast(32)),
+    }
+
+
+def measure(name, make, dt, make_solver, seconds, context, screenshot=None):
+    import particlejax as pj
+    from particlejax.bench.browser import Frontend
+
+    scene, state0 = make()
+    solver = make_solver()
+    start = time.perf_counter()
+    w = pj.view(scene, state0, dt=dt, solver=solver, fps=FPS, play=False)
+    first = time.perf_counter() - start  # compiling and the first frame
+    try:
+        count, t = 0, time.perf_counter()
+        while count < 3 or (time.perf_counter() - t < 2.0 and count < 30):
+            w.step(1)
+            count += 1
+        compute = (time.perf_counter() - t) / count
+        w.reset()
+        page = context.new_page()
+        front = Frontend(page, w)
+        w.play()
+        front.pump(1.0)  # settle
+        frames, t0, wall = w.frames, w.t, time.perf_counter()
+        front.pump(seconds)
+        wall = time.perf_counter() - wall
+        delivered = (w.frames - frames) / wall
+        simulated = (w.t - t0) / wall
+        if screenshot:
+            page.screenshot(path=screenshot, clip={"x": 0, "y": 0, "width": 500, "height": 540})
+        status = w.status
+        page.close()
+    finally:
+        w.close()
+    n = int(state0.q.shape[0])
+    return {
+        "case": name,
+        "particles": n,
+        "solver": type(solver).__name__,
+        "dt": dt,
+        "steps_per_frame": w._core.steps,
+        "first_frame_s": round(first, 2),
+        "frame_compute_ms": round(1e3 * compute, 2),
+        "fps_delivered": round(delivered, 1),
+        "simulated_per_wall_s": round(simulated, 3),
+        "status": status,
+    }
+
+
+def main(argv=None, prog="python -m particlejax.bench.view") -> int:
+    parser = argparse.ArgumentParser(prog=prog, description=__doc__.split("\n\n")[0])
+    parser.add_argument("--seconds", type=float, default=5.0)
+    parser.add_argument("--only", nargs="*", default=None, help="case names")
+    parser.add_argument("--out", default=None, help="write the rows as JSON here")
+    parser.add_argument("--screenshot", default=None, help="a PNG of the first case")
+    args = parser.parse_args(argv)
+    import jax
+
+    jax.config.update("jax_enable_x64", False)
+    from particlejax.bench.browser import open_browser
+
+    table = cases()
+    chosen = args.only or list(table)
+    unknown = [c for c in chosen if c not in table]
+    if unknown:
+        parser.error(f"--only: unknown case(s) {unknown}; choose from {list(table)}")
+    rows = []
+    with open_browser() as context:
+        for k, name in enumerate(chosen):
+            make, dt, solver = table[name]
+            try:
+                row = measure(
+                    name, make, dt, solver, args.seconds, context,
+                    args.screenshot if k == 0 else None,
+                )
+            except FloatingPointError as e:  # the step failed: say so, go on
+                row = {"case": name, "dt": dt, "status": str(e)}
+            row["load"] = round(os.getloadavg()[0], 1)  # the 1-minute load
+            rows.append(row)
+            print(json.dumps(row), flush=True)
+    if args.out:
+        with open(args.out, "w") as f:
+            json.dump(rows, f, indent=1)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,87 @@
+"""pj.view's kernel side without a browser: its checks, the drag spring, the
+sliders, reset, a blow-up, and that none of them recompiles. (The browser drives
+it in tests/test_browser.py.)"""
+
+import importlib
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import particlejax as pj
+from particlejax import scenes
+
+view_module = importlib.import_module("particlejax.view")  # pj.view: the function
+
+
+@pytest.fixture(scope="module")
+def chain():
+    return scenes.chain(3)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "error", "match"),
+    [
+        ({"dt": 0.0}, ValueError, "dt"),
+        ({"fps": -1.0}, ValueError, "fps"),
+        ({"drag_ks": -1.0}, ValueError, "drag_ks"),
+        ({"solver": "rk4"}, TypeError, "solver"),
+        ({"params": {"g": 3.0}}, ValueError, r"params\['g'\]"),
+        ({"params": {"m": lambda s: s.forces}}, ValueError, r"params\['m'\]: must"),
+        ({"params": {"g": (lambda s: s.forces[0].g, 2.0, 1.0)}}, ValueError, "low < high"),
+    ],
+)
+def test_bad_arguments_are_refused_by_name(chain, kwargs, error, match):
+    scene, s0 = chain
+    with pytest.raises(error, match=match):
+        pj.view(scene, s0, play=False, **kwargs)
+
+
+def test_the_kernel_side_drag_sliders_and_reset(chain):
+    scene, s0 = chain
+    w = pj.view(
+        scene,
+        s0,
+        dt=1e-3,
+        params={"g": lambda s: s.forces[0].g, "ks": lambda s: s.feedback.ks},
+        play=False,
+    )
+    try:
+        assert w.frames == 1 and w._core.steps == 33
+        assert w.t == pytest.approx(0.033)
+        with pytest.raises(ValueError, match="not a movable"):
+            w.grab(0, [0.0, 0.0])  # the pivot
+        with pytest.raises(ValueError, match="name: 'G' is not a parameter"):
+            w.set("G", 1.0)
+        # The frame's compiled programs (one per scene structure and solver).
+        programs = view_module._advance._cached._cache_size()
+        # Drag the end of the chain to a point it can reach, above the pivot's level.
+        target = np.array([1.5, 1.0])
+        w.grab(3, target)
+        w.step(45)  # 1.5 s
+        end = np.asarray(w.state.q[3])
+        assert np.linalg.norm(end - target) < 0.05
+        c = float(pj.violation(w.scene, w.state)[0])
+        assert c < 1e-6
+        w.release()
+        # A slider: gravity times -1 points up, and the chain rises.
+        w.set("g", -1.0)
+        np.testing.assert_allclose(np.asarray(w.scene.forces[0].g), [0.0, 9.81])
+        w.set("ks", 500.0)
+        assert float(w.scene.feedback.ks) == 500.0
+        w.reset()
+        assert w.t == 0.0
+        w.step(30)
+        assert float(jnp.mean(w.state.q[1:, 1])) > float(jnp.mean(s0.q[1:, 1])) + 0.1
+        assert view_module._advance._cached._cache_size() == programs, (
+            "the drag, a slider or reset recompiled the step"
+        )
+    finally:
+        w.close()
+
+
+def test_a_blow_up_says_when_and_what_to_try(chain):
+    scene, s0 = chain
+    with pytest.raises(FloatingPointError, match=r"between t = [\d.]+ and .*dt"):
+        w = pj.view(scene, s0, dt=0.2, fps=5, play=False)  # the first frame may fail
+        w.step(20)
