@@ -361,7 +361,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     run.add_argument(
         "--out",
-        help="the movie: .gif, .mp4 (needs ffmpeg) or .html (default particlejax.gif)",
+        help="the movie: .gif, .mp4 (needs ffmpeg) or .html, a player that works "
+        "offline: play, scrub, speed, 3D rotation, energy and |C| curves "
+        "(default particlejax.gif)",
     )
     run.add_argument("--no-movie", action="store_true", help="write no movie")
     run.add_argument("--fps", type=_positive, help="movie frame rate (default 25)")

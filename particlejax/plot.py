@@ -16,7 +16,6 @@ orthographic projection from `view = (azimuth, elevation)` in degrees.
 
 from __future__ import annotations
 
-import re
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -438,8 +437,18 @@ def _curve_rows(count: int, limit: int = 1000) -> np.ndarray:
     return np.unique(np.linspace(0, count - 1, min(count, limit)).round().astype(int))
 
 
-def player_html(scene: Scene, traj: Trajectory, rows, *, speed, trail, view, zigzag,
-                width: int, page: bool) -> str:
+def player_html(
+    scene: Scene,
+    traj: Trajectory,
+    rows,
+    *,
+    speed,
+    trail,
+    view,
+    zigzag,
+    width: int,
+    page: bool,
+) -> str:
     """The HTML player of `animate`: the frames `rows` of traj, the curves of every
     row (at most a thousand), the drawing code inlined. page: a whole document
     (else a fragment for a notebook's output)."""
@@ -451,7 +460,11 @@ def player_html(scene: Scene, traj: Trajectory, rows, *, speed, trail, view, zig
     curve = _curve_rows(len(t))
     sub = Trajectory(traj.t[curve], traj.q[curve], traj.v[curve])
     e = np.asarray(_energy(scene, sub), dtype=float)
-    c = np.asarray(_violation(scene, sub)[0], dtype=float) if scene.constraints else None
+    c = (
+        np.asarray(_violation(scene, sub)[0], dtype=float)
+        if scene.constraints
+        else None
+    )
     finite = lambda x: [float(v) if np.isfinite(v) else None for v in x]
     data = {
         "geometry": geometry(scene, q[rows], view, zigzag=zigzag),
@@ -469,14 +482,14 @@ def player_html(scene: Scene, traj: Trajectory, rows, *, speed, trail, view, zig
     uid = f"pj-player-{uuid.uuid4().hex[:8]}"
     text = json.dumps(data, separators=(",", ":")).replace("</", "<\\/")
     script = (
-        f"<div id=\"{uid}\" class=\"pj-player\"></div>\n<script>\n(function () {{\n"
+        f'<div id="{uid}" class="pj-player"></div>\n<script>\n(function () {{\n'
         f"{web_script('render', 'player')}\n"
-        f"pjPlayer(document.getElementById(\"{uid}\"), {text});\n}})();\n</script>\n"
+        f'pjPlayer(document.getElementById("{uid}"), {text});\n}})();\n</script>\n'
     )
     if not page:
         return script
     return (
-        "<!DOCTYPE html>\n<html>\n<head>\n<meta charset=\"utf-8\">\n"
+        '<!DOCTYPE html>\n<html>\n<head>\n<meta charset="utf-8">\n'
         "<title>particlejax</title>\n</head>\n<body>\n" + script + "</body>\n</html>\n"
     )
 

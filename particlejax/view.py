@@ -37,7 +37,7 @@ from .scene import Scene
 from .state import State
 
 IN_FLIGHT = 2  # frames sent and not yet drawn before the stepping waits
-DRAG_HZ = 4.0  # the drag spring's frequency on the whole scene's mass, at most
+DRAG_HZ = 1.5  # the drag spring's frequency on the whole scene's mass, at most
 
 
 class _Pointer(eqx.Module):
@@ -72,7 +72,9 @@ def _slider(name, spec, scene: Scene):
     try:
         leaf = where(scene)
     except Exception as e:
-        raise ValueError(f"params[{name!r}]: selecting from the scene failed: {e}")
+        raise ValueError(
+            f"params[{name!r}]: selecting from the scene failed: {e}"
+        ) from None
     if not (isinstance(leaf, jax.Array) and jnp.issubdtype(leaf.dtype, jnp.inexact)):
         raise ValueError(
             f"params[{name!r}]: must select a float array of the scene (a leaf such "
@@ -150,8 +152,7 @@ def _widget_class():
         release(), step(frames), close(); properties state, t, scene."""
 
         _esm = (
-            plot.web_script("render", "view")
-            + "\nexport default { render: pjView };\n"
+            plot.web_script("render", "view") + "\nexport default { render: pjView };\n"
         )
         geometry = traitlets.Dict().tag(sync=True)
         q0 = traitlets.Unicode().tag(sync=True)
@@ -227,8 +228,9 @@ def _widget_class():
 class _Core:
     """The kernel side of a view: the scene, its state, the thread that steps."""
 
-    def __init__(self, scene, state0, *, dt, solver, params, fps, speed, drag_ks,
-                 drag_kd, view):
+    def __init__(
+        self, scene, state0, *, dt, solver, params, fps, speed, drag_ks, drag_kd, view
+    ):
         scene.check_state(state0)
         self.d = state0.d
         self.scene0 = scene
@@ -244,8 +246,12 @@ class _Core:
         dtype = state0.q.dtype
         zero = jnp.zeros(self.d, dtype)
         self.pointer = _Pointer(zero, zero, jnp.zeros((), dtype), jnp.zeros((), dtype))
-        tether = Tether(jnp.zeros(1, jnp.int32), self.pointer, jnp.zeros(1, dtype),
-                        jnp.zeros(1, dtype))
+        tether = Tether(
+            jnp.zeros(1, jnp.int32),
+            self.pointer,
+            jnp.zeros(1, dtype),
+            jnp.zeros(1, dtype),
+        )
         self.live = Scene(
             scene.mass,
             scene.forces + (tether,),
@@ -253,7 +259,9 @@ class _Core:
             scene.feedback,
             multipliers=self.scene.multipliers,
         )
-        self.sliders = {name: _slider(name, spec, scene) for name, spec in params.items()}
+        self.sliders = {
+            name: _slider(name, spec, scene) for name, spec in params.items()
+        }
         self.values = {name: s[5] for name, s in self.sliders.items()}
         self.geometry = plot.geometry(scene, _reach(scene, state0), view)
         self.state, self.t = state0, 0.0
@@ -273,8 +281,13 @@ class _Core:
 
     def slider_specs(self):
         return [
-            {"name": name, "lo": lo, "hi": hi, "value": self.values[name],
-             "label": name + (" \u00d7" if kind == "scale" else "")}
+            {
+                "name": name,
+                "lo": lo,
+                "hi": hi,
+                "value": self.values[name],
+                "label": name + (" \u00d7" if kind == "scale" else ""),
+            }
             for name, (_, kind, _, lo, hi, _) in self.sliders.items()
         ]
 
@@ -353,7 +366,9 @@ class _Core:
     def _point(self, point):
         p = np.asarray(point, dtype=float).reshape(-1)
         if p.shape != (self.d,) or not np.all(np.isfinite(p)):
-            raise ValueError(f"point: expected {self.d} finite coordinates, got {point!r}")
+            raise ValueError(
+                f"point: expected {self.d} finite coordinates, got {point!r}"
+            )
         return p
 
     def grab(self, i, point):
@@ -397,15 +412,21 @@ class _Core:
             a = np.asarray(self.state.q[i]) if self.start is None else self.start
             self.start = b
         pointer = _Pointer(
-            jnp.asarray(a, dtype), jnp.asarray(b, dtype),
-            jnp.asarray(t0, dtype), jnp.asarray(t1, dtype),
+            jnp.asarray(a, dtype),
+            jnp.asarray(b, dtype),
+            jnp.asarray(t0, dtype),
+            jnp.asarray(t1, dtype),
         )
         # New leaves in the same tether (its constructor's checks trace target)
         return eqx.tree_at(
             lambda f: (f.i, f.target, f.ks, f.kd),
             tether,
-            (jnp.asarray([i], tether.i.dtype), pointer,
-             jnp.asarray([ks], dtype), jnp.asarray([kd], dtype)),
+            (
+                jnp.asarray([i], tether.i.dtype),
+                pointer,
+                jnp.asarray([ks], dtype),
+                jnp.asarray([kd], dtype),
+            ),
         )
 
     def frame(self):
@@ -418,8 +439,13 @@ class _Core:
             scene, y = self.scene, self.state
         dtype = y.q.dtype  # arrays, not Python numbers: nothing recompiles
         y, t, c, e, finite = _advance(
-            live, scene, self.solver, y, jnp.asarray(t0, dtype),
-            jnp.asarray(self.dt, dtype), jnp.asarray(self.steps),
+            live,
+            scene,
+            self.solver,
+            y,
+            jnp.asarray(t0, dtype),
+            jnp.asarray(self.dt, dtype),
+            jnp.asarray(self.steps),
         )
         if not bool(finite):
             with self.lock:
@@ -453,7 +479,9 @@ class _Core:
                 "C": c,
                 "E": e,
                 "grabbed": -1 if self.grabbed is None else self.grabbed,
-                "target": None if self.grabbed is None else list(map(float, self.target)),
+                "target": None
+                if self.grabbed is None
+                else list(map(float, self.target)),
             }
             self.in_flight += 1
         self.widget.send(message, [q.tobytes()])
@@ -539,8 +567,15 @@ def view(
             f"pj.FastProjection(), diffrax.Midpoint(), ...), got {solver!r}"
         )
     core = _Core(
-        scene, state0, dt=float(dt), solver=solver, params=dict(params or {}),
-        fps=float(fps), speed=float(speed), drag_ks=drag_ks, drag_kd=drag_kd,
+        scene,
+        state0,
+        dt=float(dt),
+        solver=solver,
+        params=dict(params or {}),
+        fps=float(fps),
+        speed=float(speed),
+        drag_ks=drag_ks,
+        drag_kd=drag_kd,
         view=view,
     )
     widget = _widget_class()(core, int(width))

@@ -98,14 +98,18 @@ def test_the_html_player(chrome, tmp_path):
     box = page.locator(".pj-scrub").bounding_box()
     cursors = []
     for fraction in (0.2, 0.9):  # scrub: click along the slider
-        page.mouse.click(box["x"] + fraction * box["width"], box["y"] + box["height"] / 2)
+        page.mouse.click(
+            box["x"] + fraction * box["width"], box["y"] + box["height"] / 2
+        )
         k = page.evaluate("document.querySelector('.pj-player').pj.frame")
         assert 0 < k < len(rows)
         image = pixels(page, ".pj-scene")
         free = [i for i in range(9) if i not in (0, 2)]
         here = to_pixels(geometry, q[rows[k]], view, width)
         assert all(blue_at(image, here[i]) for i in free), f"frame {k} not drawn"
-        other = to_pixels(geometry, q[rows[(k + len(rows) // 2) % len(rows)]], view, width)
+        other = to_pixels(
+            geometry, q[rows[(k + len(rows) // 2) % len(rows)]], view, width
+        )
         assert not any(blue_at(image, other[i]) for i in free)
         # the curves' cursor: a red column at the frame's time
         curves = pixels(page, ".pj-curves")
@@ -129,7 +133,9 @@ def test_the_live_view(chrome, tmp_path):
         w.play()
         front.pump(0.5)
         assert w.frames >= 5
-        geometry = page.evaluate("document.querySelector('.pj-view').parentNode.pj.geometry")
+        geometry = page.evaluate(
+            "document.querySelector('.pj-view').parentNode.pj.geometry"
+        )
         width = page.evaluate("document.querySelector('.pj-scene').width")
         box = page.locator(".pj-scene").bounding_box()
         border = page.evaluate("document.querySelector('.pj-scene').clientLeft")

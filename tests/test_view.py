@@ -28,7 +28,11 @@ def chain():
         ({"solver": "rk4"}, TypeError, "solver"),
         ({"params": {"g": 3.0}}, ValueError, r"params\['g'\]"),
         ({"params": {"m": lambda s: s.forces}}, ValueError, r"params\['m'\]: must"),
-        ({"params": {"g": (lambda s: s.forces[0].g, 2.0, 1.0)}}, ValueError, "low < high"),
+        (
+            {"params": {"g": (lambda s: s.forces[0].g, 2.0, 1.0)}},
+            ValueError,
+            "low < high",
+        ),
     ],
 )
 def test_bad_arguments_are_refused_by_name(chain, kwargs, error, match):

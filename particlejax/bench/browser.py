@@ -15,7 +15,6 @@ import os
 import queue
 import shutil
 import tempfile
-import threading
 from contextlib import contextmanager
 
 INSTALL = (
@@ -101,7 +100,10 @@ window.pjFromKernel = (text, buffers) => {
     return new DataView(bytes.buffer);
   });
   if (data.method === "update") {
-    for (const [k, v] of Object.entries(data.state)) { state[k] = v; fire("change:" + k); }
+    for (const [k, v] of Object.entries(data.state)) {
+      state[k] = v;
+      fire("change:" + k);
+    }
   } else if (data.method === "custom") {
     fire("msg:custom", data.content, bufs);
   }
@@ -139,9 +141,8 @@ class Frontend:
             for k, v in widget.get_state().items()
             if k not in ("_esm", "_css") and not k.startswith("_view")
         }
-        html = (
-            _HOST.replace("STATE", json.dumps(state).replace("</", "<\\/"))
-            .replace("ESM", json.dumps(widget._esm).replace("</", "<\\/"))
+        html = _HOST.replace("STATE", json.dumps(state).replace("</", "<\\/")).replace(
+            "ESM", json.dumps(widget._esm).replace("</", "<\\/")
         )
         page.set_content(html)
         page.wait_for_function("window.pjReady === true")
@@ -153,8 +154,11 @@ class Frontend:
     def _receive(self, text, buffers):
         data = json.loads(text)
         self.widget.comm.handle_msg(
-            {"content": {"data": data, "comm_id": self.widget.comm.comm_id},
-             "buffers": [], "metadata": {}}
+            {
+                "content": {"data": data, "comm_id": self.widget.comm.comm_id},
+                "buffers": [],
+                "metadata": {},
+            }
         )
 
     def pump(self, seconds: float = 0.0) -> int:
@@ -169,9 +173,9 @@ class Frontend:
             except queue.Empty:
                 self.page.wait_for_timeout(1)
             else:
-                self.page.evaluate("([t, b]) => window.pjFromKernel(t, b)", [text, buffers])
+                self.page.evaluate(
+                    "([t, b]) => window.pjFromKernel(t, b)", [text, buffers]
+                )
                 count += 1
             if time.perf_counter() >= end:
                 return count
-
-

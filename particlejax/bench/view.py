@@ -3,11 +3,12 @@ browser (headless Chromium, `particlejax.bench.browser`), and where the time of
 a frame goes.
 
     python -m particlejax.bench.view [--seconds S] [--only NAME ...] [--out FILE]
-        [--screenshot PNG]
+    python -m particlejax.bench.view --screenshot docs/view.png   # the README's
 
 For each case (a scene, its step dt and solver) it opens a view at 30 frames a
 second of real time (speed 1: each frame advances 1/30 s of simulated time),
-plays it for S seconds and counts the frames the page acknowledged; separately
+plays it for S seconds and counts the frames the page acknowledged (float64
+unless --float32); separately
 it times the kernel's frame (the compiled call of round(1 / (30 dt)) steps) in
 the calling thread. A case the machine cannot keep up with delivers fewer than
 30 frames a second and its simulated time runs slower than real time.
@@ -40,7 +41,7 @@ def cases():
     }
 
 
-def measure(name, make, dt, make_solver, seconds, context, screenshot=None):
+def measure(name, make, dt, make_solver, seconds, context):
     import particlejax as pj
     from particlejax.bench.browser import Frontend
 
@@ -65,8 +66,6 @@ def measure(name, make, dt, make_solver, seconds, context, screenshot=None):
         wall = time.perf_counter() - wall
         delivered = (w.frames - frames) / wall
         simulated = (w.t - t0) / wall
-        if screenshot:
-            page.screenshot(path=screenshot, clip={"x": 0, "y": 0, "width": 500, "height": 540})
         status = w.status
         page.close()
     finally:
@@ -86,18 +85,76 @@ def measure(name, make, dt, make_solver, seconds, context, screenshot=None):
     }
 
 
+def screenshot(path: str, seconds: float = 1.0) -> None:
+    """A PNG of the live view of a 10x10 rod cloth with its free corner held by the
+    mouse and pulled aside (the README's picture): the browser and front end of
+    the tests."""
+    import numpy as np
+
+    import particlejax as pj
+    from particlejax import plot
+    from particlejax.bench.browser import Frontend, open_browser
+
+    scene, state0 = pj.scenes.cloth(10, 10)
+    w = pj.view(
+        scene,
+        state0,
+        dt=2e-3,
+        params={"gravity": lambda s: s.forces[0].g},
+        play=False,
+    )
+    try:
+        with open_browser() as context:
+            page = context.new_page()
+            front = Frontend(page, w)
+            w.play()
+            while w.t < 1.5:  # let it fall (in simulated time: the machine may lag)
+                front.pump(0.1)
+            page.click(".pj-play")
+            front.pump(0.3)
+            g = w.geometry
+            box = page.locator(".pj-scene").bounding_box()
+            i = 99  # the corner opposite the pins' row
+            p = plot.to_screen(np.asarray(w.state.q[i]), g["view"])
+            c = plot.to_screen(np.asarray(g["center"]), g["view"])
+            scale = w.width / (2 * g["half"])
+            x = box["x"] + 1 + w.width / 2 + (p[0] - c[0]) * scale
+            y = box["y"] + 1 + w.width / 2 - (p[1] - c[1]) * scale
+            page.mouse.move(x, y)
+            page.mouse.down()
+            w.play()
+            page.mouse.move(x + 60, y - 30, steps=8)
+            held = w.t
+            while w.t < held + seconds:
+                front.pump(0.1)
+            page.screenshot(
+                path=path, clip={"x": 0, "y": 0, "width": 500, "height": 560}
+            )
+            page.mouse.up()
+    finally:
+        w.close()
+
+
 def main(argv=None, prog="python -m particlejax.bench.view") -> int:
     parser = argparse.ArgumentParser(prog=prog, description=__doc__.split("\n\n")[0])
     parser.add_argument("--seconds", type=float, default=5.0)
     parser.add_argument("--only", nargs="*", default=None, help="case names")
     parser.add_argument("--out", default=None, help="write the rows as JSON here")
-    parser.add_argument("--screenshot", default=None, help="a PNG of the first case")
+    parser.add_argument(
+        "--screenshot", default=None, help="write the README's picture (a PNG) only"
+    )
+    parser.add_argument(
+        "--float32", action="store_true", help="JAX's default dtype (else float64)"
+    )
     args = parser.parse_args(argv)
     import jax
 
-    jax.config.update("jax_enable_x64", False)
+    jax.config.update("jax_enable_x64", not args.float32)
     from particlejax.bench.browser import open_browser
 
+    if args.screenshot:
+        screenshot(args.screenshot)
+        return 0
     table = cases()
     chosen = args.only or list(table)
     unknown = [c for c in chosen if c not in table]
@@ -105,13 +162,10 @@ def main(argv=None, prog="python -m particlejax.bench.view") -> int:
         parser.error(f"--only: unknown case(s) {unknown}; choose from {list(table)}")
     rows = []
     with open_browser() as context:
-        for k, name in enumerate(chosen):
+        for name in chosen:
             make, dt, solver = table[name]
             try:
-                row = measure(
-                    name, make, dt, solver, args.seconds, context,
-                    args.screenshot if k == 0 else None,
-                )
+                row = measure(name, make, dt, solver, args.seconds, context)
             except FloatingPointError as e:  # the step failed: say so, go on
                 row = {"case": name, "dt": dt, "status": str(e)}
             row["load"] = round(os.getloadavg()[0], 1)  # the 1-minute load
