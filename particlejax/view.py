@@ -37,7 +37,11 @@ from .scene import Scene
 from .state import State
 
 IN_FLIGHT = 2  # frames sent and not yet drawn before the stepping waits
-DRAG_HZ = 1.5  # the drag spring's frequency on the whole scene's mass, at most
+# The kernel reads the browser's acknowledgements only between cells: while a cell
+# runs, a page that has answered before is taken to be drawing, and the stepping
+# goes on after waiting this long (a page never seen gets nothing more).
+STALL_S = 0.5
+DRAG_HZ = 2.5  # the drag spring's frequency on the whole scene's mass, at most
 
 
 class _Pointer(eqx.Module):
@@ -274,6 +278,7 @@ class _Core:
         self.wake = threading.Condition(self.lock)
         self.running = False
         self.in_flight = 0
+        self.seen = False  # a page has said hello
         self.stopped = False
         self.thread: threading.Thread | None = None
 
@@ -300,6 +305,7 @@ class _Core:
         elif kind == "hello":  # a (new) page: nothing of ours is in flight there
             with self.lock:
                 self.in_flight = 0
+                self.seen = True
                 self.wake.notify_all()
             self.send()
         elif kind == "play":
@@ -490,11 +496,16 @@ class _Core:
         deadline = time.perf_counter()
         while True:
             with self.lock:
+                waited = time.perf_counter()
                 while not self.stopped and (
                     not self.running or self.in_flight >= IN_FLIGHT
                 ):
                     self.wake.wait(0.1)
                     deadline = time.perf_counter()
+                    if not self.running:
+                        waited = deadline
+                    elif self.seen and deadline - waited > STALL_S:
+                        self.in_flight = 0  # a busy kernel: its acks are queued
                 if self.stopped:
                     return
             try:

@@ -64,7 +64,9 @@ def test_the_kernel_side_drag_sliders_and_reset(chain):
         w.grab(3, target)
         w.step(45)  # 1.5 s
         end = np.asarray(w.state.q[3])
-        assert np.linalg.norm(end - target) < 0.05
+        # a spring of DRAG_HZ holds its weight g / w^2 below the pointer
+        sag = 9.81 / (2 * np.pi * view_module.DRAG_HZ) ** 2
+        assert np.linalg.norm(end - target) < 1.5 * sag
         c = float(pj.violation(w.scene, w.state)[0])
         assert c < 1e-6
         w.release()
@@ -89,3 +91,27 @@ def test_a_blow_up_says_when_and_what_to_try(chain):
     with pytest.raises(FloatingPointError, match=r"between t = [\d.]+ and .*dt"):
         w = pj.view(scene, s0, dt=0.2, fps=5, play=False)  # the first frame may fail
         w.step(20)
+
+
+def test_the_thread_waits_for_a_page_and_goes_on_when_the_kernel_is_busy(chain):
+    """Unwatched, the view computes the frames it may have in flight and waits; once
+    a page has answered, unanswered frames (the kernel reads acknowledgements only
+    between cells) hold it up for STALL_S at most."""
+    import time
+
+    scene, s0 = chain
+    w = pj.view(scene, s0, play=True)  # no page: nobody acknowledges
+    try:
+        time.sleep(1.5)
+        alone = w.frames
+        assert alone <= 1 + view_module.IN_FLIGHT
+        w._core.handle({"type": "hello"})  # a page appeared, then went quiet
+        time.sleep(2.0)
+        assert w.frames >= alone + 4
+        w.pause()
+        time.sleep(0.3)
+        paused = w.frames
+        time.sleep(0.7)
+        assert w.frames == paused
+    finally:
+        w.close()
