@@ -28,11 +28,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import plot
+from .constraints import Pin
 from .diagnostics import energy as _energy
 from .diagnostics import violation as _violation
 from .dynamics import vector_field
 from .forces import Tether
-from .integrate import RK4
+from .integrate import RK4, _check_driven, _with_tolerances
+from .integrators import _base
 from .scene import Scene
 from .state import State
 
@@ -233,7 +235,19 @@ class _Core:
     """The kernel side of a view: the scene, its state, the thread that steps."""
 
     def __init__(
-        self, scene, state0, *, dt, solver, params, fps, speed, drag_ks, drag_kd, view
+        self,
+        scene,
+        state0,
+        *,
+        dt,
+        solver,
+        params,
+        fps,
+        speed,
+        drag,
+        drag_ks,
+        drag_kd,
+        view,
     ):
         scene.check_state(state0)
         self.d = state0.d
@@ -263,6 +277,18 @@ class _Core:
             scene.feedback,
             multipliers=self.scene.multipliers,
         )
+        self.drag = drag
+        self.pinned = None
+        if drag == "pin":  # the same scene and a pin that follows the pointer
+            movable = int(np.flatnonzero(np.isfinite(mass))[0])
+            pin = Pin(jnp.asarray([movable], jnp.int32), self.pointer)
+            self.pinned = Scene(
+                scene.mass,
+                scene.forces,
+                scene.constraints + (pin,),
+                scene.feedback,
+                multipliers=scene.multipliers,
+            ).resolved(self.d)
         self.sliders = {
             name: _slider(name, spec, scene) for name, spec in params.items()
         }
@@ -368,6 +394,8 @@ class _Core:
             self.values[name] = value
             self.scene = eqx.tree_at(where, self.scene, jnp.asarray(new))
             self.live = eqx.tree_at(where, self.live, jnp.asarray(new))
+            if self.pinned is not None:
+                self.pinned = eqx.tree_at(where, self.pinned, jnp.asarray(new))
 
     def _point(self, point):
         p = np.asarray(point, dtype=float).reshape(-1)
@@ -435,13 +463,36 @@ class _Core:
             ),
         )
 
+    def _pin(self, t0, t1):
+        """The pinned scene, its pin on the held particle and along the pointer's
+        path over the frame [t0, t1]."""
+        i = self.grabbed
+        a = np.asarray(self.state.q[i]) if self.start is None else self.start
+        b, self.start = self.target, self.target
+        dtype = self.state.q.dtype
+        pointer = _Pointer(
+            jnp.asarray(a, dtype),
+            jnp.asarray(b, dtype),
+            jnp.asarray(t0, dtype),
+            jnp.asarray(t1, dtype),
+        )
+        pin = self.pinned.constraints[-1]
+        return eqx.tree_at(
+            lambda s: (s.constraints[-1].i, s.constraints[-1].at),
+            self.pinned,
+            (jnp.asarray([i], pin.i.dtype), pointer),
+        )
+
     def frame(self):
         """One frame: `steps` steps of dt, then the positions to the browser."""
         with self.lock:
             t0, span = self.t, self.steps * self.dt
-            live = eqx.tree_at(
-                lambda s: s.forces[-1], self.live, self._tether(t0, t0 + span)
-            )
+            if self.pinned is not None and self.grabbed is not None:
+                live = self._pin(t0, t0 + span)
+            else:
+                live = eqx.tree_at(
+                    lambda s: s.forces[-1], self.live, self._tether(t0, t0 + span)
+                )
             scene, y = self.scene, self.state
         dtype = y.q.dtype  # arrays, not Python numbers: nothing recompiles
         y, t, c, e, finite = _advance(
@@ -529,6 +580,7 @@ def view(
     params: dict[str, Callable | tuple] | None = None,
     fps: float = 30.0,
     speed: float = 1.0,
+    drag: str = "spring",
     drag_ks: float | None = None,
     drag_kd: float | None = None,
     view=None,
@@ -553,8 +605,11 @@ def view(
     spring, `pj.Tether` to the pointer's path over the frame, of stiffness drag_ks
     and damping drag_kd (defaults: a spring of DRAG_HZ on the scene's movable mass
     at most, within the held particle's step stability, critically damped on that
-    particle). In 3D the pointer moves in the plane through the particle facing
-    the camera; dragging empty space turns the camera.
+    particle). drag="pin" holds it by a moving `pj.Pin` instead (exactly at the
+    pointer, the constraints permitting: a pin dragged out of a chain's reach
+    makes the constraints contradict each other; for RK4-like solvers only, a
+    moving pin being a driven constraint). In 3D the pointer moves in the plane
+    through the particle facing the camera; dragging empty space turns the camera.
     view: (azimuth, elevation) in degrees for d = 3. width: pixels.
     play: start stepping at once. The first frame is computed before this returns
     (the step compiles then, and a bad scene fails here, not in the thread).
@@ -568,6 +623,8 @@ def view(
     for name, x in (("dt", dt), ("fps", fps), ("speed", speed)):
         if not (isinstance(x, (int, float)) and math.isfinite(x) and x > 0):
             raise ValueError(f"{name}: expected a number > 0, got {x!r}")
+    if drag not in ("spring", "pin"):
+        raise ValueError(f"drag: expected 'spring' or 'pin', got {drag!r}")
     for name, x in (("drag_ks", drag_ks), ("drag_kd", drag_kd)):
         if x is not None and not (math.isfinite(x) and x >= 0):
             raise ValueError(f"{name}: expected a number >= 0, got {x!r}")
@@ -577,6 +634,21 @@ def view(
             f"solver: expected a diffrax solver (pj.RK4(), pj.RATTLE(), "
             f"pj.FastProjection(), diffrax.Midpoint(), ...), got {solver!r}"
         )
+    if isinstance(solver, diffrax.SemiImplicitEuler):
+        raise ValueError(
+            "solver: diffrax.SemiImplicitEuler steps q and v as two terms, and the "
+            "view steps one pj.State; use pj.RK4(), pj.RATTLE() or another solver"
+        )
+    _check_driven(scene, solver)  # as pj.simulate does
+    if drag == "pin" and isinstance(solver, _base.AbstractProjection):
+        raise ValueError(
+            f"drag: 'pin' holds the particle by a moving pin, a driven constraint, "
+            f"and pj.{type(solver).__name__}() projects onto constraints fixed in "
+            "time; use drag='spring' or solver=pj.RK4()"
+        )
+    # Implicit solvers get Newton tolerances of the dtype at fixed steps, as in
+    # pj.simulate.
+    solver = _with_tolerances(solver, diffrax.ConstantStepSize(), state0.q.dtype)
     core = _Core(
         scene,
         state0,
@@ -585,6 +657,7 @@ def view(
         params=dict(params or {}),
         fps=float(fps),
         speed=float(speed),
+        drag=drag,
         drag_ks=drag_ks,
         drag_kd=drag_kd,
         view=view,

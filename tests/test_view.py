@@ -115,3 +115,27 @@ def test_the_thread_waits_for_a_page_and_goes_on_when_the_kernel_is_busy(chain):
         assert w.frames == paused
     finally:
         w.close()
+
+
+def test_drag_by_a_moving_pin(chain):
+    scene, s0 = chain
+    with pytest.raises(ValueError, match="drag: 'pin' holds"):
+        pj.view(scene, s0, drag="pin", solver=pj.RATTLE(), play=False)
+    with pytest.raises(ValueError, match="drag: expected"):
+        pj.view(scene, s0, drag="rope", play=False)
+    w = pj.view(scene, s0, dt=1e-3, drag="pin", play=False)
+    try:
+        start, target = np.asarray(w.state.q[3]), np.array([1.5, 1.0])
+        w.grab(3, start)
+        for k in range(1, 31):  # the pointer moves there over a second
+            w.move(start + k / 30 * (target - start))
+            w.step(1)
+        w.step(10)
+        # the pin holds it at the pointer (the spring would leave it g / w^2 below)
+        assert np.linalg.norm(np.asarray(w.state.q[3]) - target) < 1e-3
+        assert float(pj.violation(w.scene, w.state)[0]) < 1e-6  # the rods too
+        w.release()
+        w.step(5)
+        assert np.linalg.norm(np.asarray(w.state.q[3]) - target) > 1e-2  # it falls
+    finally:
+        w.close()
