@@ -43,7 +43,7 @@ IN_FLIGHT = 2  # frames sent and not yet drawn before the stepping waits
 # runs, a page that has answered before is taken to be drawing, and the stepping
 # goes on after waiting this long (a page never seen gets nothing more).
 STALL_S = 0.5
-DRAG_HZ = 2.5  # the drag spring's frequency on the whole scene's mass, at most
+DRAG_HZ = 2.0  # the drag spring's frequency on the whole scene's mass, at most
 
 
 class _Pointer(eqx.Module):

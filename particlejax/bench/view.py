@@ -99,7 +99,7 @@ def screenshot(path: str, seconds: float = 1.0) -> None:
     w = pj.view(
         scene,
         state0,
-        dt=2e-3,
+        dt=1e-3,
         params={"gravity": lambda s: s.forces[0].g},
         play=False,
     )
@@ -107,9 +107,15 @@ def screenshot(path: str, seconds: float = 1.0) -> None:
         with open_browser() as context:
             page = context.new_page()
             front = Frontend(page, w)
+            def until(t, wall=60.0):  # in simulated time: the machine may lag
+                end = time.perf_counter() + wall
+                while w.t < t and not w.status and time.perf_counter() < end:
+                    front.pump(0.1)
+                if w.status or w.t < t:
+                    raise RuntimeError(f"the view stopped at t = {w.t}: {w.status}")
+
             w.play()
-            while w.t < 1.5:  # let it fall (in simulated time: the machine may lag)
-                front.pump(0.1)
+            until(1.5)  # let it fall
             page.click(".pj-play")
             front.pump(0.3)
             g = w.geometry
@@ -124,9 +130,7 @@ def screenshot(path: str, seconds: float = 1.0) -> None:
             page.mouse.down()
             w.play()
             page.mouse.move(x + 60, y - 30, steps=8)
-            held = w.t
-            while w.t < held + seconds:
-                front.pump(0.1)
+            until(w.t + seconds)
             page.screenshot(
                 path=path, clip={"x": 0, "y": 0, "width": 500, "height": 560}
             )

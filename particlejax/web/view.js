@@ -63,8 +63,11 @@ function pjView({ model, el }) {
   }
   model.on("msg:custom", (msg, buffers) => {
     if (msg.type !== "frame") return;
+    // a DataView (anywidget, ipywidgets 8), a typed array or an ArrayBuffer
     const b = buffers[0];
-    q = new Float32Array(b.buffer.slice(b.byteOffset, b.byteOffset + b.byteLength));
+    q = new Float32Array(
+      b instanceof ArrayBuffer ? b.slice(0) : b.buffer.slice(b.byteOffset, b.byteOffset + b.byteLength),
+    );
     const now = performance.now();
     arrivals.push(now);
     while (arrivals.length && arrivals[0] < now - 1000) arrivals.shift();
