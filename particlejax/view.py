@@ -61,9 +61,9 @@ class _Pointer(eqx.Module):
 
 
 def _slider(name, spec, scene: Scene):
-    """(selector, kind, lo, hi, value): kind "value" sets every entry of the leaf
-    to the slider's value; "scale" (a leaf whose entries differ, a gravity vector)
-    multiplies the leaf as given by it."""
+    """(selector, kind, the leaf at the start, low, high, value): kind "value" sets
+    every entry of the leaf to the slider's value; "scale" (a leaf whose entries
+    differ, a gravity vector) multiplies the starting leaf by it."""
     if callable(spec):
         where, bounds = spec, None
     elif isinstance(spec, tuple) and len(spec) == 3:
@@ -251,7 +251,6 @@ class _Core:
     ):
         scene.check_state(state0)
         self.d = state0.d
-        self.scene0 = scene
         self.scene = scene.resolved(self.d)
         self.state0 = state0
         self.dt, self.solver = dt, solver

@@ -107,6 +107,7 @@ def screenshot(path: str, seconds: float = 1.0) -> None:
         with open_browser() as context:
             page = context.new_page()
             front = Frontend(page, w)
+
             def until(t, wall=60.0):  # in simulated time: the machine may lag
                 end = time.perf_counter() + wall
                 while w.t < t and not w.status and time.perf_counter() < end:
