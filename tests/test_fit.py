@@ -2,6 +2,7 @@
 noise where said), fits start from a wrong guess, and the answer is compared with
 the truth. Small sizes; notebooks/fitting.ipynb runs the full ones."""
 
+import diffrax
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -236,3 +237,158 @@ def test_tolerances_are_checked():
         fit(scene, traj, ks, gtol=2.0)
     with pytest.raises(ValueError, match="params"):
         fit(scene, traj, lambda s: s.forces[0].ks * 2)
+
+
+# ---------------------------------------------------------------------------
+# Methods: Levenberg-Marquardt, forward mode, and the choice between them.
+
+
+def spring_case(ks=100.0, kd=0.5, guess=0.6):
+    """A damped spring observed every 20th step for 1 s (positions only), and a
+    guess `guess` times the truth."""
+    truth, state0 = pj.scenes.spring(ks=ks, kd=kd)
+    observed = positions_only(pj.simulate(truth, state0, 1.0, 1e-3), every=20)
+    guess, _ = pj.scenes.spring(ks=ks * guess, kd=kd * guess)
+    return guess, observed, state0
+
+
+def test_forward_mode_equals_reverse_mode_and_finite_differences():
+    from particlejax.fit._methods import residuals_and_jacobian, value_and_grad_forward
+
+    truth, state0 = pj.scenes.chain(3)
+    t1, dt = 0.3, 1e-2
+    observed = pj.simulate(truth, state0, t1, dt, save_every=5).q
+
+    def residuals(y, adjoint=None):
+        # Rod lengths and g from log-space unknowns, as the fit sees them.
+        scene = eqx.tree_at(lambda s: s.constraints[0].length, truth, jnp.exp(y[:3]))
+        scene = eqx.tree_at(
+            lambda s: s.forces[0].g, scene, jnp.array([0.0, -9.0]) * jnp.exp(y[3])
+        )
+        start = pj.project(scene, state0)
+        q = pj.simulate(scene, start, t1, dt, save_every=5, adjoint=adjoint).q
+        return (q - observed).reshape(-1)
+
+    y = jnp.array([0.1, -0.05, 0.02, 0.03])
+    fwd = lambda y: residuals(y, diffrax.ForwardMode())
+    loss = lambda r: lambda y: jnp.sum(r(y) ** 2)
+    value, g_fwd = value_and_grad_forward(loss(fwd), y)
+    g_rev = jax.grad(loss(residuals))(y)
+    h = 1e-6
+    g_fd = np.array(
+        [
+            (loss(residuals)(y.at[k].add(h)) - loss(residuals)(y.at[k].add(-h)))
+            / (2 * h)
+            for k in range(4)
+        ]
+    )
+    np.testing.assert_allclose(value, loss(residuals)(y), rtol=1e-12)
+    np.testing.assert_allclose(g_fwd, g_rev, rtol=1e-9)
+    np.testing.assert_allclose(g_fwd, g_fd, rtol=1e-6)
+    assert np.min(np.abs(g_fd)) > 1e-3  # every entry is exercised
+    # The residuals' Jacobian: p forward tangents == R reverse cotangents.
+    r_f, J_f = residuals_and_jacobian(fwd, y, "forward")
+    r_r, J_r = residuals_and_jacobian(residuals, y, "reverse")
+    np.testing.assert_allclose(r_f, r_r, rtol=1e-12)
+    np.testing.assert_allclose(J_f, J_r, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(2 * J_f.T @ r_f, g_fd, rtol=1e-6)
+
+
+def test_the_fit_takes_the_same_steps_in_either_mode():
+    # One compiled problem, differentiated both ways: the first gradient norm and
+    # the Levenberg-Marquardt iterates agree.
+    guess, observed, state0 = spring_case()
+    select = lambda s: (s.forces[0].ks, s.forces[0].kd)
+    runs = {
+        mode: fit(guess, observed, select, state0=state0, steps=3, jacobian=mode)
+        for mode in ("forward", "reverse")
+    }
+    assert {r.jacobian for r in runs.values()} == {"forward", "reverse"}
+    assert all(r.method == "levenberg-marquardt" for r in runs.values())
+    f, r = runs["forward"], runs["reverse"]
+    np.testing.assert_allclose(f.history, r.history, rtol=1e-9)
+    np.testing.assert_allclose(f.scene.forces[0].ks, r.scene.forces[0].ks, rtol=1e-9)
+    lbfgs = {
+        mode: fit(
+            guess,
+            observed,
+            select,
+            state0=state0,
+            steps=1,
+            method="lbfgs",
+            jacobian=mode,
+        )
+        for mode in ("forward", "reverse")
+    }
+    np.testing.assert_allclose(
+        lbfgs["forward"].grad_norm, lbfgs["reverse"].grad_norm, rtol=1e-9
+    )
+
+
+def test_levenberg_marquardt_needs_far_fewer_iterations_than_lbfgs():
+    # The same least-squares fit (ks and kd of a damped spring, from 40% off) to
+    # the same tolerance: Gauss-Newton curvature against curvature L-BFGS learns.
+    guess, observed, state0 = spring_case(guess=0.6)
+    select = lambda s: (s.forces[0].ks, s.forces[0].kd)
+    runs = {
+        m: fit(guess, observed, select, state0=state0, steps=100, method=m, gtol=1e-9)
+        for m in ("levenberg-marquardt", "lbfgs")
+    }
+    for m, run in runs.items():
+        ks, kd = float(run.scene.forces[0].ks[0]), float(run.scene.forces[0].kd[0])
+        assert run.converged, (m, run)
+        assert abs(ks - 100.0) / 100.0 <= 1e-6 and abs(kd - 0.5) / 0.5 <= 1e-5, (
+            m,
+            ks,
+            kd,
+        )
+    lm, lbfgs = runs["levenberg-marquardt"].steps, runs["lbfgs"].steps
+    assert 3 * lm <= lbfgs, (lm, lbfgs)
+
+
+def test_default_choice_by_unknowns_and_what_it_reports(monkeypatch):
+    from particlejax.fit import _methods
+
+    guess, observed, state0 = spring_case()
+    ks = lambda s: s.forces[0].ks
+    few = fit(guess, observed, ks, state0=state0, steps=2)
+    assert (few.method, few.jacobian, few.unknowns) == (
+        "levenberg-marquardt",
+        "forward",
+        1,
+    )
+    assert "levenberg-marquardt" in repr(few)
+    # The start state fitted too: 1 + 2 * 2 unknowns.
+    assert fit(guess, observed, ks, steps=1).unknowns == 5
+    # Above the limits: L-BFGS, and the gradient in reverse mode.
+    monkeypatch.setattr(_methods, "LM_MAX", 0)
+    monkeypatch.setattr(_methods, "FORWARD_MAX", 0)
+    many = fit(guess, observed, ks, state0=state0, steps=2)
+    assert (many.method, many.jacobian) == ("lbfgs", "reverse")
+    # An optax optimizer given is the optimizer used.
+    sgd = fit(guess, observed, ks, state0=state0, steps=2, optimizer=optax.sgd(1e-3))
+    assert sgd.method == "optax"
+    with pytest.raises(ValueError, match="method"):
+        fit(guess, observed, ks, method="newton")
+    with pytest.raises(ValueError, match="method"):
+        fit(guess, observed, ks, method="levenberg-marquardt", optimizer=optax.sgd(1.0))
+    with pytest.raises(ValueError, match="jacobian"):
+        fit(guess, observed, ks, jacobian="both")
+
+
+@pytest.mark.parametrize("method", ["levenberg-marquardt", "lbfgs"])
+def test_float32_fit(method):
+    # Everything in float32 (x64 stays on for the rest of the suite): the fitted
+    # leaf keeps its dtype and the answer is as good as float32 allows.
+    f32 = lambda tree: jax.tree.map(
+        lambda x: x.astype(jnp.float32) if jnp.issubdtype(x.dtype, jnp.floating) else x,
+        tree,
+    )
+    guess, observed, state0 = spring_case(guess=0.7)
+    guess, observed, state0 = f32(guess), f32(observed), f32(state0)
+    select = lambda s: (s.forces[0].ks, s.forces[0].kd)
+    result = fit(guess, observed, select, state0=state0, steps=40, method=method)
+    ks, kd = result.scene.forces[0].ks, result.scene.forces[0].kd
+    assert ks.dtype == jnp.float32 and kd.dtype == jnp.float32
+    assert abs(float(ks[0]) - 100.0) / 100.0 <= 1e-3, (result, ks)
+    assert abs(float(kd[0]) - 0.5) / 0.5 <= 1e-2, (result, kd)
