@@ -392,3 +392,35 @@ def test_float32_fit(method):
     assert ks.dtype == jnp.float32 and kd.dtype == jnp.float32
     assert abs(float(ks[0]) - 100.0) / 100.0 <= 1e-3, (result, ks)
     assert abs(float(kd[0]) - 0.5) / 0.5 <= 1e-2, (result, kd)
+
+
+# ---------------------------------------------------------------------------
+# Fitting at scale, at CI size (notebooks/fitting.ipynb runs the 16-link chain).
+
+
+def test_recovers_every_rod_length_of_a_chain_from_noisy_motion():
+    # 4 links, each its own length, released straight out; positions with noise
+    # 1e-3 of the chain's length every 0.02 s for 1 s; every length 40% off.
+    links = 4
+    rng = np.random.default_rng(0)
+    lengths = rng.uniform(0.8, 1.2, links) / links
+    chain, _ = pj.scenes.chain(links, length=1.0 / links)
+    truth = eqx.tree_at(lambda s: s.constraints[0].length, chain, jnp.asarray(lengths))
+    q0 = jnp.concatenate(
+        [jnp.zeros((1, 2)), jnp.cumsum(jnp.stack([lengths, 0 * lengths], -1), 0)]
+    )
+    start = pj.State(q0, jnp.zeros_like(q0))
+    clean = pj.simulate(truth, start, 1.0, 1e-3, save_every=20)
+    noise = 1e-3 * jax.random.normal(jax.random.PRNGKey(1), clean.q.shape)
+    observed = positions_only(pj.Trajectory(clean.t, clean.q + noise, clean.v))
+    off = lengths * rng.choice([0.6, 1.4], links)
+    guess = eqx.tree_at(lambda s: s.constraints[0].length, chain, jnp.asarray(off))
+    result = fit(
+        guess, observed, lambda s: s.constraints[0].length, state0=start, dt=1e-3
+    )
+    assert (result.method, result.jacobian) == ("levenberg-marquardt", "forward")
+    assert result.converged and result.steps <= 12, result
+    fitted = np.asarray(result.scene.constraints[0].length)
+    err = np.abs(fitted - lengths) / lengths
+    # The guess was 40% off: only a fit that found the truth is within 1%.
+    assert np.median(err) <= 1e-2 and err.max() <= 3e-2, err
