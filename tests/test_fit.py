@@ -424,3 +424,30 @@ def test_recovers_every_rod_length_of_a_chain_from_noisy_motion():
     err = np.abs(fitted - lengths) / lengths
     # The guess was 40% off: only a fit that found the truth is within 1%.
     assert np.median(err) <= 1e-2 and err.max() <= 3e-2, err
+
+
+def test_independent_fits_at_once_recover_each_trajectorys_own_parameters():
+    # Three springs of different stiffness, observed together: independent=True
+    # fits each its own ks in one vmapped run; the shared fit (one ks for all)
+    # cannot match any of them.
+    ks_true = np.array([70.0, 100.0, 140.0])
+    trajs = []
+    for ks in ks_true:
+        truth, state0 = pj.scenes.spring(ks=float(ks), kd=0.2)
+        trajs.append(positions_only(pj.simulate(truth, state0, 0.6, 1e-3), every=20))
+    observed = pj.Trajectory(
+        jnp.stack([t.t for t in trajs]),
+        jnp.stack([t.q for t in trajs]),
+        jnp.stack([t.v for t in trajs]),
+    )
+    starts = pj.State(jnp.stack([state0.q] * 3), jnp.stack([state0.v] * 3))
+    guess, _ = pj.scenes.spring(ks=100.0 * 0.6, kd=0.2)
+    ks = lambda s: s.forces[0].ks
+    results = fit(guess, observed, ks, state0=starts, independent=True)
+    assert isinstance(results, list) and len(results) == 3
+    fitted = np.array([float(r.scene.forces[0].ks[0]) for r in results])
+    np.testing.assert_allclose(fitted, ks_true, rtol=1e-6)
+    assert all(r.converged and r.method == "levenberg-marquardt" for r in results)
+    assert all(r.history.shape == (r.steps,) for r in results)
+    with pytest.raises(ValueError, match="independent"):
+        fit(guess, trajs[0], ks, state0=state0, independent=True)

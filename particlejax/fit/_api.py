@@ -10,6 +10,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
+from jax.flatten_util import ravel_pytree
 
 from ..scene import Scene
 from ..state import State, Trajectory
@@ -120,8 +121,9 @@ def fit(
     project_states: bool = True,
     progress: bool | None = None,
     return_states: bool = False,
+    independent: bool = False,
     **simulate_options,
-) -> FitResult:
+) -> FitResult | list[FitResult]:
     """Fit the leaves `params` selects so that rollouts of `scene` match `observed`.
 
     scene: the `pj.Scene` holding the initial guess.
@@ -178,6 +180,11 @@ def fit(
     return_states: also return the fitted start states, one per segment: a
         `pj.State` with q and v of shape (K, n, d); for a batch a tuple (q, v) of
         shape (b, K, n, d) each.
+    independent: with a batch of b trajectories, give each its own parameters:
+        b independent fits of one structure, run at once (each Levenberg-Marquardt
+        step vmapped over the fits; each fit stops on its own), returned as a list
+        of b `FitResult`s. Default False: one set of parameters for the whole
+        batch, one loss over all its trajectories (their rollouts vmapped).
     simulate_options: passed on to `pj.simulate` (solver, adjoint, ...).
 
     Returns a `FitResult`: it unpacks as (fitted scene, loss history of shape
@@ -198,6 +205,8 @@ def fit(
         raise ValueError(
             f"jacobian: expected one of {_methods.JACOBIANS}, got {jacobian!r}"
         )
+    if not isinstance(independent, bool):
+        raise TypeError(f"independent: expected True or False, got {independent!r}")
     if not isinstance(steps, (int, np.integer)) or steps < 1:
         raise ValueError(f"steps: must be an int >= 1, got {steps!r}")
     for name, tol in (("rtol", rtol), ("gtol", gtol)):
@@ -329,6 +338,29 @@ def fit(
         bool(project_states),
         tuple(sorted(simulate_options.items(), key=lambda kv: kv[0])),
     )
+    if independent:
+        if single:
+            raise ValueError(
+                "independent: needs a batch of trajectories, observed.q of shape "
+                "(b, T, n, d)"
+            )
+        return _fit_each(
+            scene,
+            params,
+            problem,
+            transforms,
+            u,
+            data,
+            b,
+            optimizer,
+            method,
+            jacobian,
+            steps,
+            rtol,
+            gtol,
+            progress,
+            return_states,
+        )
     p = sum(int(np.size(x)) for x in jax.tree.leaves(u))
     R = jax.eval_shape(
         lambda: problem.residuals(u["params"], *problem.free_states(u, data), data)
@@ -411,12 +443,13 @@ def _run_least_squares(problem, u, data, steps, rtol, gtol, jacobian, bar):
 
     The history holds the loss at the accepted point after each step (a rejected
     trial leaves it unchanged), so it never rises."""
-    state, unravel = _methods.lm_init(problem, u, data)
+    state = _methods.lm_init(problem, u, data)
+    unravel = ravel_pytree(u)[1]
     history: list[float] = []
     reason, g0, gnorm = "steps", None, np.nan
     for _ in range(steps):
         state, value, gnorm, decrease = _methods.lm_step(
-            problem, unravel, state, data, jacobian
+            problem, u, state, data, jacobian
         )
         value, gnorm, decrease = float(value), float(gnorm), float(decrease)
         bar.update(value)
@@ -431,3 +464,117 @@ def _run_least_squares(problem, u, data, steps, rtol, gtol, jacobian, bar):
         if reason != "steps":
             break
     return unravel(state.y), history, reason, gnorm
+
+
+def _fit_each(
+    scene,
+    params,
+    problem,
+    transforms,
+    u,
+    data,
+    b,
+    optimizer,
+    method,
+    jacobian,
+    steps,
+    rtol,
+    gtol,
+    progress,
+    return_states,
+) -> list[FitResult]:
+    """b independent fits at once: the batch axis of u and data becomes an axis of
+    fits, each fit's own problem has one trajectory, and one vmapped
+    Levenberg-Marquardt step advances them all. A fit that has stopped keeps its
+    state while the others go on."""
+    each = lambda x: None if x is None else jax.tree.map(lambda a: a[:, None], x)
+    data = {key: each(value) for key, value in data.items()}
+    u = {
+        "params": tuple(jnp.broadcast_to(x, (b, *x.shape)) for x in u["params"]),
+        "state0": each(u["state0"]),
+        "segments": each(u["segments"]),
+    }
+    one = jax.tree.map(lambda a: a[0], u)
+    p = sum(int(np.size(x)) for x in jax.tree.leaves(one))
+    R = jax.eval_shape(
+        lambda: problem.residuals(
+            one["params"],
+            *problem.free_states(one, jax.tree.map(lambda a: a[0], data)),
+            jax.tree.map(lambda a: a[0], data),
+        )
+    ).shape[0]
+    method, jacobian = _methods.choose(method, jacobian, optimizer, p, R)
+    if method != "levenberg-marquardt":
+        raise ValueError(
+            f"independent: runs Levenberg-Marquardt fits ({p} unknowns each here; "
+            f"method {method!r} was chosen); pass method='levenberg-marquardt' or fit "
+            "the trajectories one at a time"
+        )
+    problem = _methods.in_mode(problem, jacobian)
+    state = _methods.lm_init_each(problem, u, data)
+    unravel = ravel_pytree(one)[1]
+    histories = [[] for _ in range(b)]
+    reasons, g0, gnorms = ["steps"] * b, [None] * b, [np.nan] * b
+    done = np.zeros(b, bool)
+    bar = _progress(steps, steps >= 50 if progress is None else bool(progress))
+    for _ in range(steps):
+        new, values, norms, decreases = _methods.lm_step_each(
+            problem, u, state, data, jacobian
+        )
+        keep = jnp.asarray(done)
+        state = jax.tree.map(
+            lambda old, x, keep=keep: jnp.where(
+                keep.reshape(-1, *[1] * (x.ndim - 1)), old, x
+            ),
+            state,
+            new,
+        )
+        for i in np.flatnonzero(~done):
+            value, gnorm, decrease = (
+                float(values[i]),
+                float(norms[i]),
+                float(decreases[i]),
+            )
+            history = histories[i]
+            if not history or value < history[-1]:
+                reasons[i] = _stopped(history, value, gnorm, g0[i], rtol, gtol)
+            if (
+                np.isfinite(value)
+                and decrease <= rtol * value
+                and reasons[i] == "steps"
+            ):
+                reasons[i] = "rtol"
+            history.append(value)
+            g0[i] = gnorm if g0[i] is None else g0[i]
+            gnorms[i] = gnorm
+            done[i] = reasons[i] != "steps"
+        bar.update(float(np.min(values)))
+        if done.all():
+            break
+    bar.close()
+    results = []
+    for i in range(b):
+        best = unravel(state.y[i])
+        values = [tr(x) for tr, x in zip(transforms, best["params"], strict=True)]
+        fitted = _put(scene, _selection(scene, params), values)
+        states = None
+        if return_states:
+            data_i = jax.tree.map(lambda a, i=i: a[i], data)
+            q0, v0 = problem.starts(
+                problem.scene(best["params"]), *problem.free_states(best, data_i)
+            )
+            states = State(q0[0], v0[0])
+        results.append(
+            FitResult(
+                fitted,
+                np.asarray(histories[i]),
+                states,
+                reasons[i],
+                gnorms[i],
+                return_states,
+                method,
+                jacobian,
+                p,
+            )
+        )
+    return results

@@ -273,9 +273,8 @@ class _LMState(eqx.Module):
     trial: jax.Array
 
 
-def lm_init(problem: _Problem, u, data) -> tuple[_LMState, Any]:
-    """The state before the first step (which evaluates u), and the unravel
-    function from flat unknowns back to u's structure."""
+def lm_init(problem: _Problem, u, data) -> _LMState:
+    """The state before the first step (which evaluates u)."""
     y, unravel = ravel_pytree(u)
     R = jax.eval_shape(lambda y: _residuals(problem, unravel, y, data), y).shape[0]
     inf = jnp.asarray(jnp.inf, y.dtype)
@@ -288,7 +287,7 @@ def lm_init(problem: _Problem, u, data) -> tuple[_LMState, Any]:
         jnp.asarray(2.0, y.dtype),
         y,
     )
-    return state, unravel
+    return state
 
 
 def _residuals(problem: _Problem, unravel, y, data):
@@ -296,13 +295,14 @@ def _residuals(problem: _Problem, unravel, y, data):
     return problem.residuals(u["params"], *problem.free_states(u, data), data)
 
 
-@eqx.filter_jit
-def lm_step(problem: _Problem, unravel, state: _LMState, data, jacobian: str):
+def _lm_step(problem: _Problem, template, state: _LMState, data, jacobian: str):
     """Evaluate the trial point, accept it if the loss fell by enough of what the
     linear model predicted (Nielsen's damping update), and solve for the next.
 
+    template: the unknowns' structure (u at the start; only its shapes are read).
     Returns (new state, loss at the accepted point, |grad| there, the next step's
     predicted loss decrease)."""
+    unravel = ravel_pytree(template)[1]
     r_fn = lambda y: _residuals(problem, unravel, y, data)
     res, jac = residuals_and_jacobian(r_fn, state.trial, jacobian)
     value = _finite_or_inf(jnp.sum(res * res), res, jac)
@@ -341,3 +341,10 @@ def lm_step(problem: _Problem, unravel, state: _LMState, data, jacobian: str):
     gnorm = 2 * jnp.linalg.norm(jac.T @ res)
     new = _LMState(y, res, jac, value, lam, nu, y + step)
     return new, value, gnorm, decrease
+
+
+lm_step = eqx.filter_jit(_lm_step)
+# Independent fits at once: one step of each, vmapped (the problem is shared, the
+# unknowns, state and data have a leading axis of fits).
+lm_step_each = eqx.filter_jit(eqx.filter_vmap(_lm_step, in_axes=(None, 0, 0, 0, None)))
+lm_init_each = eqx.filter_vmap(lm_init, in_axes=(None, 0, 0))
