@@ -358,8 +358,8 @@ def test_default_choice_by_unknowns_and_what_it_reports(monkeypatch):
         1,
     )
     assert "levenberg-marquardt" in repr(few)
-    # The start state fitted too: 1 + 2 * 2 unknowns.
-    assert fit(guess, observed, ks, steps=1).unknowns == 5
+    # The start state fitted too: q and v of the anchor and the bob, in 2D.
+    assert fit(guess, observed, ks, steps=1).unknowns == 1 + 2 * 2 * 2
     # Above the limits: L-BFGS, and the gradient in reverse mode.
     monkeypatch.setattr(_methods, "LM_MAX", 0)
     monkeypatch.setattr(_methods, "FORWARD_MAX", 0)
