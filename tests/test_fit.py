@@ -2,6 +2,8 @@
 noise where said), fits start from a wrong guess, and the answer is compared with
 the truth. Small sizes; notebooks/fitting.ipynb runs the full ones."""
 
+import os
+
 import diffrax
 import equinox as eqx
 import jax
@@ -326,24 +328,30 @@ def test_the_fit_takes_the_same_steps_in_either_mode():
 
 
 def test_levenberg_marquardt_needs_far_fewer_iterations_than_lbfgs():
-    # The same least-squares fit (ks and kd of a damped spring, from 40% off) to
-    # the same tolerance: Gauss-Newton curvature against curvature L-BFGS learns.
-    guess, observed, state0 = spring_case(guess=0.6)
-    select = lambda s: (s.forces[0].ks, s.forces[0].kd)
+    # The same least-squares fit (the rod lengths of a 4-link chain from noisy
+    # motion, every length 40% off) to the same tolerances: Gauss-Newton curvature
+    # against the curvature L-BFGS learns from gradients.
+    from particlejax.bench.fitting import chain_case
+
+    guess, observed, start, lengths = chain_case(4)
     runs = {
-        m: fit(guess, observed, select, state0=state0, steps=100, method=m, gtol=1e-9)
+        m: fit(
+            guess,
+            observed,
+            lambda s: s.constraints[0].length,
+            state0=start,
+            dt=1e-3,
+            steps=100,
+            method=m,
+        )
         for m in ("levenberg-marquardt", "lbfgs")
     }
-    for m, run in runs.items():
-        ks, kd = float(run.scene.forces[0].ks[0]), float(run.scene.forces[0].kd[0])
-        assert run.converged, (m, run)
-        assert abs(ks - 100.0) / 100.0 <= 1e-6 and abs(kd - 0.5) / 0.5 <= 1e-5, (
-            m,
-            ks,
-            kd,
-        )
-    lm, lbfgs = runs["levenberg-marquardt"].steps, runs["lbfgs"].steps
-    assert 3 * lm <= lbfgs, (lm, lbfgs)
+    lm, lbfgs = runs["levenberg-marquardt"], runs["lbfgs"]
+    err = np.abs(np.asarray(lm.scene.constraints[0].length) - lengths) / lengths
+    assert lm.converged and np.median(err) <= 1e-2, (lm, err)
+    assert 3 * lm.steps <= lbfgs.steps, (lm, lbfgs)
+    # L-BFGS, given its many more iterations, gets no lower.
+    assert lbfgs.history.min() >= lm.history.min() * (1 - 1e-6), (lm, lbfgs)
 
 
 def test_default_choice_by_unknowns_and_what_it_reports(monkeypatch):
@@ -376,22 +384,44 @@ def test_default_choice_by_unknowns_and_what_it_reports(monkeypatch):
         fit(guess, observed, ks, jacobian="both")
 
 
-@pytest.mark.parametrize("method", ["levenberg-marquardt", "lbfgs"])
-def test_float32_fit(method):
-    # Everything in float32 (x64 stays on for the rest of the suite): the fitted
-    # leaf keeps its dtype and the answer is as good as float32 allows.
-    f32 = lambda tree: jax.tree.map(
-        lambda x: x.astype(jnp.float32) if jnp.issubdtype(x.dtype, jnp.floating) else x,
-        tree,
+FLOAT32_FIT = """
+import jax, jax.numpy as jnp, particlejax as pj
+truth, state0 = pj.scenes.spring(ks=100.0, kd=0.5)
+traj = pj.simulate(truth, state0, 1.0, 1e-3)
+q = traj.q[::20]
+observed = pj.Trajectory(traj.t[::20], q, jnp.full_like(q, jnp.nan))
+guess, _ = pj.scenes.spring(ks=70.0, kd=0.35)
+for method in ("levenberg-marquardt", "lbfgs"):
+    r = pj.fit(guess, observed, lambda s: (s.forces[0].ks, s.forces[0].kd),
+               state0=state0, steps=40, method=method)
+    ks, kd = r.scene.forces[0].ks, r.scene.forces[0].kd
+    assert ks.dtype == kd.dtype == jnp.float32, (ks.dtype, kd.dtype)
+    print(r.method, r.jacobian, r.steps, float(ks[0]), float(kd[0]))
+"""
+
+
+def test_float32_fit_in_a_fresh_process():
+    # JAX's default dtype: x64 off from the start (it cannot be turned off for one
+    # test once arrays exist), strict promotion as in the suite. Both methods keep
+    # float32 and get as close as float32 allows.
+    import subprocess
+    import sys
+
+    env = {**os.environ, "JAX_ENABLE_X64": "0", "JAX_NUMPY_DTYPE_PROMOTION": "strict"}
+    run = subprocess.run(
+        [sys.executable, "-c", FLOAT32_FIT],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=900,
     )
-    guess, observed, state0 = spring_case(guess=0.7)
-    guess, observed, state0 = f32(guess), f32(observed), f32(state0)
-    select = lambda s: (s.forces[0].ks, s.forces[0].kd)
-    result = fit(guess, observed, select, state0=state0, steps=40, method=method)
-    ks, kd = result.scene.forces[0].ks, result.scene.forces[0].kd
-    assert ks.dtype == jnp.float32 and kd.dtype == jnp.float32
-    assert abs(float(ks[0]) - 100.0) / 100.0 <= 1e-3, (result, ks)
-    assert abs(float(kd[0]) - 0.5) / 0.5 <= 1e-2, (result, kd)
+    assert run.returncode == 0, run.stderr[-3000:]
+    lines = run.stdout.split("\n")[:2]
+    assert [line.split()[0] for line in lines] == ["levenberg-marquardt", "lbfgs"]
+    for line in lines:
+        ks, kd = (float(x) for x in line.split()[3:])
+        assert abs(ks - 100.0) / 100.0 <= 1e-3, line
+        assert abs(kd - 0.5) / 0.5 <= 1e-2, line
 
 
 # ---------------------------------------------------------------------------
