@@ -2,6 +2,9 @@
 noise where said), fits start from a wrong guess, and the answer is compared with
 the truth. Small sizes; notebooks/fitting.ipynb runs the full ones."""
 
+import os
+
+import diffrax
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -236,3 +239,245 @@ def test_tolerances_are_checked():
         fit(scene, traj, ks, gtol=2.0)
     with pytest.raises(ValueError, match="params"):
         fit(scene, traj, lambda s: s.forces[0].ks * 2)
+
+
+# ---------------------------------------------------------------------------
+# Methods: Levenberg-Marquardt, forward mode, and the choice between them.
+
+
+def spring_case(ks=100.0, kd=0.5, guess=0.6):
+    """A damped spring observed every 20th step for 1 s (positions only), and a
+    guess `guess` times the truth."""
+    truth, state0 = pj.scenes.spring(ks=ks, kd=kd)
+    observed = positions_only(pj.simulate(truth, state0, 1.0, 1e-3), every=20)
+    guess, _ = pj.scenes.spring(ks=ks * guess, kd=kd * guess)
+    return guess, observed, state0
+
+
+def test_forward_mode_equals_reverse_mode_and_finite_differences():
+    from particlejax.fit._methods import residuals_and_jacobian, value_and_grad_forward
+
+    truth, state0 = pj.scenes.chain(3)
+    t1, dt = 0.3, 1e-2
+    observed = pj.simulate(truth, state0, t1, dt, save_every=5).q
+
+    def residuals(y, adjoint=None):
+        # Rod lengths and g from log-space unknowns, as the fit sees them.
+        scene = eqx.tree_at(lambda s: s.constraints[0].length, truth, jnp.exp(y[:3]))
+        scene = eqx.tree_at(
+            lambda s: s.forces[0].g, scene, jnp.array([0.0, -9.0]) * jnp.exp(y[3])
+        )
+        start = pj.project(scene, state0)
+        q = pj.simulate(scene, start, t1, dt, save_every=5, adjoint=adjoint).q
+        return (q - observed).reshape(-1)
+
+    y = jnp.array([0.1, -0.05, 0.02, 0.03])
+    fwd = lambda y: residuals(y, diffrax.ForwardMode())
+    loss = lambda r: lambda y: jnp.sum(r(y) ** 2)
+    value, g_fwd = value_and_grad_forward(loss(fwd), y)
+    g_rev = jax.grad(loss(residuals))(y)
+    h = 1e-6
+    g_fd = np.array(
+        [
+            (loss(residuals)(y.at[k].add(h)) - loss(residuals)(y.at[k].add(-h)))
+            / (2 * h)
+            for k in range(4)
+        ]
+    )
+    np.testing.assert_allclose(value, loss(residuals)(y), rtol=1e-12)
+    np.testing.assert_allclose(g_fwd, g_rev, rtol=1e-9)
+    np.testing.assert_allclose(g_fwd, g_fd, rtol=1e-6)
+    assert np.min(np.abs(g_fd)) > 1e-3  # every entry is exercised
+    # The residuals' Jacobian: p forward tangents == R reverse cotangents.
+    r_f, J_f = residuals_and_jacobian(fwd, y, "forward")
+    r_r, J_r = residuals_and_jacobian(residuals, y, "reverse")
+    np.testing.assert_allclose(r_f, r_r, rtol=1e-12)
+    np.testing.assert_allclose(J_f, J_r, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(2 * J_f.T @ r_f, g_fd, rtol=1e-6)
+
+
+def test_the_fit_takes_the_same_steps_in_either_mode():
+    # One compiled problem, differentiated both ways: the first gradient norm and
+    # the Levenberg-Marquardt iterates agree.
+    guess, observed, state0 = spring_case()
+    select = lambda s: (s.forces[0].ks, s.forces[0].kd)
+    runs = {
+        mode: fit(guess, observed, select, state0=state0, steps=3, jacobian=mode)
+        for mode in ("forward", "reverse")
+    }
+    assert {r.jacobian for r in runs.values()} == {"forward", "reverse"}
+    assert all(r.method == "levenberg-marquardt" for r in runs.values())
+    f, r = runs["forward"], runs["reverse"]
+    np.testing.assert_allclose(f.history, r.history, rtol=1e-9)
+    np.testing.assert_allclose(f.scene.forces[0].ks, r.scene.forces[0].ks, rtol=1e-9)
+    lbfgs = {
+        mode: fit(
+            guess,
+            observed,
+            select,
+            state0=state0,
+            steps=1,
+            method="lbfgs",
+            jacobian=mode,
+        )
+        for mode in ("forward", "reverse")
+    }
+    np.testing.assert_allclose(
+        lbfgs["forward"].grad_norm, lbfgs["reverse"].grad_norm, rtol=1e-9
+    )
+
+
+def test_levenberg_marquardt_needs_far_fewer_iterations_than_lbfgs():
+    # The same least-squares fit (the rod lengths of a 4-link chain from noisy
+    # motion, every length 40% off) to the same tolerances: Gauss-Newton curvature
+    # against the curvature L-BFGS learns from gradients.
+    from particlejax.bench.fitting import chain_case
+
+    guess, observed, start, lengths = chain_case(4)
+    runs = {
+        m: fit(
+            guess,
+            observed,
+            lambda s: s.constraints[0].length,
+            state0=start,
+            dt=1e-3,
+            steps=100,
+            method=m,
+        )
+        for m in ("levenberg-marquardt", "lbfgs")
+    }
+    lm, lbfgs = runs["levenberg-marquardt"], runs["lbfgs"]
+    err = np.abs(np.asarray(lm.scene.constraints[0].length) - lengths) / lengths
+    assert lm.converged and np.median(err) <= 1e-2, (lm, err)
+    assert 3 * lm.steps <= lbfgs.steps, (lm, lbfgs)
+    # L-BFGS, given its many more iterations, gets no lower.
+    assert lbfgs.history.min() >= lm.history.min() * (1 - 1e-6), (lm, lbfgs)
+
+
+def test_default_choice_by_unknowns_and_what_it_reports(monkeypatch):
+    from particlejax.fit import _methods
+
+    guess, observed, state0 = spring_case()
+    ks = lambda s: s.forces[0].ks
+    few = fit(guess, observed, ks, state0=state0, steps=2)
+    assert (few.method, few.jacobian, few.unknowns) == (
+        "levenberg-marquardt",
+        "forward",
+        1,
+    )
+    assert "levenberg-marquardt" in repr(few)
+    # The start state fitted too: q and v of the anchor and the bob, in 2D.
+    assert fit(guess, observed, ks, steps=1).unknowns == 1 + 2 * 2 * 2
+    # Above the limits: L-BFGS, and the gradient in reverse mode.
+    monkeypatch.setattr(_methods, "LM_MAX", 0)
+    monkeypatch.setattr(_methods, "FORWARD_MAX", 0)
+    many = fit(guess, observed, ks, state0=state0, steps=2)
+    assert (many.method, many.jacobian) == ("lbfgs", "reverse")
+    # An optax optimizer given is the optimizer used.
+    sgd = fit(guess, observed, ks, state0=state0, steps=2, optimizer=optax.sgd(1e-3))
+    assert sgd.method == "optax"
+    with pytest.raises(ValueError, match="method"):
+        fit(guess, observed, ks, method="newton")
+    with pytest.raises(ValueError, match="method"):
+        fit(guess, observed, ks, method="levenberg-marquardt", optimizer=optax.sgd(1.0))
+    with pytest.raises(ValueError, match="jacobian"):
+        fit(guess, observed, ks, jacobian="both")
+
+
+FLOAT32_FIT = """
+import jax, jax.numpy as jnp, particlejax as pj
+truth, state0 = pj.scenes.spring(ks=100.0, kd=0.5)
+traj = pj.simulate(truth, state0, 1.0, 1e-3)
+q = traj.q[::20]
+observed = pj.Trajectory(traj.t[::20], q, jnp.full_like(q, jnp.nan))
+guess, _ = pj.scenes.spring(ks=70.0, kd=0.35)
+for method in ("levenberg-marquardt", "lbfgs"):
+    r = pj.fit(guess, observed, lambda s: (s.forces[0].ks, s.forces[0].kd),
+               state0=state0, steps=40, method=method)
+    ks, kd = r.scene.forces[0].ks, r.scene.forces[0].kd
+    assert ks.dtype == kd.dtype == jnp.float32, (ks.dtype, kd.dtype)
+    print(r.method, r.jacobian, r.steps, float(ks[0]), float(kd[0]))
+"""
+
+
+def test_float32_fit_in_a_fresh_process():
+    # JAX's default dtype: x64 off from the start (it cannot be turned off for one
+    # test once arrays exist), strict promotion as in the suite. Both methods keep
+    # float32 and get as close as float32 allows.
+    import subprocess
+    import sys
+
+    env = {**os.environ, "JAX_ENABLE_X64": "0", "JAX_NUMPY_DTYPE_PROMOTION": "strict"}
+    run = subprocess.run(
+        [sys.executable, "-c", FLOAT32_FIT],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=900,
+    )
+    assert run.returncode == 0, run.stderr[-3000:]
+    lines = run.stdout.split("\n")[:2]
+    assert [line.split()[0] for line in lines] == ["levenberg-marquardt", "lbfgs"]
+    for line in lines:
+        ks, kd = (float(x) for x in line.split()[3:])
+        assert abs(ks - 100.0) / 100.0 <= 1e-3, line
+        assert abs(kd - 0.5) / 0.5 <= 1e-2, line
+
+
+# ---------------------------------------------------------------------------
+# Fitting at scale, at CI size (notebooks/fitting.ipynb runs the 16-link chain).
+
+
+def test_recovers_every_rod_length_of_a_chain_from_noisy_motion():
+    # 4 links, each its own length, released straight out; positions with noise
+    # 1e-3 of the chain's length every 0.02 s for 1 s; every length 40% off.
+    links = 4
+    rng = np.random.default_rng(0)
+    lengths = rng.uniform(0.8, 1.2, links) / links
+    chain, _ = pj.scenes.chain(links, length=1.0 / links)
+    truth = eqx.tree_at(lambda s: s.constraints[0].length, chain, jnp.asarray(lengths))
+    q0 = jnp.concatenate(
+        [jnp.zeros((1, 2)), jnp.cumsum(jnp.stack([lengths, 0 * lengths], -1), 0)]
+    )
+    start = pj.State(q0, jnp.zeros_like(q0))
+    clean = pj.simulate(truth, start, 1.0, 1e-3, save_every=20)
+    noise = 1e-3 * jax.random.normal(jax.random.PRNGKey(1), clean.q.shape)
+    observed = positions_only(pj.Trajectory(clean.t, clean.q + noise, clean.v))
+    off = lengths * rng.choice([0.6, 1.4], links)
+    guess = eqx.tree_at(lambda s: s.constraints[0].length, chain, jnp.asarray(off))
+    result = fit(
+        guess, observed, lambda s: s.constraints[0].length, state0=start, dt=1e-3
+    )
+    assert (result.method, result.jacobian) == ("levenberg-marquardt", "forward")
+    assert result.converged and result.steps <= 12, result
+    fitted = np.asarray(result.scene.constraints[0].length)
+    err = np.abs(fitted - lengths) / lengths
+    # The guess was 40% off: only a fit that found the truth is within 1%.
+    assert np.median(err) <= 1e-2 and err.max() <= 3e-2, err
+
+
+def test_independent_fits_at_once_recover_each_trajectorys_own_parameters():
+    # Three springs of different stiffness, observed together: independent=True
+    # fits each its own ks in one vmapped run; the shared fit (one ks for all)
+    # cannot match any of them.
+    ks_true = np.array([70.0, 100.0, 140.0])
+    trajs = []
+    for ks in ks_true:
+        truth, state0 = pj.scenes.spring(ks=float(ks), kd=0.2)
+        trajs.append(positions_only(pj.simulate(truth, state0, 0.6, 1e-3), every=20))
+    observed = pj.Trajectory(
+        jnp.stack([t.t for t in trajs]),
+        jnp.stack([t.q for t in trajs]),
+        jnp.stack([t.v for t in trajs]),
+    )
+    starts = pj.State(jnp.stack([state0.q] * 3), jnp.stack([state0.v] * 3))
+    guess, _ = pj.scenes.spring(ks=100.0 * 0.6, kd=0.2)
+    ks = lambda s: s.forces[0].ks
+    results = fit(guess, observed, ks, state0=starts, independent=True)
+    assert isinstance(results, list) and len(results) == 3
+    fitted = np.array([float(r.scene.forces[0].ks[0]) for r in results])
+    np.testing.assert_allclose(fitted, ks_true, rtol=1e-6)
+    assert all(r.converged and r.method == "levenberg-marquardt" for r in results)
+    assert all(r.history.shape == (r.steps,) for r in results)
+    with pytest.raises(ValueError, match="independent"):
+        fit(guess, trajs[0], ks, state0=state0, independent=True)
