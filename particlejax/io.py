@@ -836,7 +836,7 @@ def _load_rollout(directory: Path) -> Trajectory:
         "the chunks do not all hold the same constraint multipliers",
     )
     if lams and lams[0] is not None:
-        lams = tuple(jnp.concatenate(blocks) for blocks in zip(*lams))
+        lams = tuple(jnp.concatenate(blocks) for blocks in zip(*lams, strict=True))
     else:
         lams = None
     return Trajectory(

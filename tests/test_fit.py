@@ -481,3 +481,19 @@ def test_independent_fits_at_once_recover_each_trajectorys_own_parameters():
     assert all(r.history.shape == (r.steps,) for r in results)
     with pytest.raises(ValueError, match="independent"):
         fit(guess, trajs[0], ks, state0=state0, independent=True)
+
+
+def test_multiple_shooting_refuses_a_driven_constraint():
+    """Each segment restarts its clock at 0: a constraint that moves with t (the
+    shaken pivot of Kapitza's pendulum) would be read at the wrong times."""
+    scene, state0 = pj.scenes.kapitza(frequency=40.0)
+    observed = positions_only(pj.simulate(scene, state0, 0.2, 1e-3), every=20)
+    with pytest.raises(ValueError, match="shooting.*constraints"):
+        fit(
+            scene,
+            observed,
+            lambda s: s.forces[0].g,
+            state0=state0,
+            steps=2,
+            shooting=2,
+        )

@@ -518,7 +518,7 @@ def test_the_rollout_id_counts_functions_and_solver_settings_by_value():
 def _equal_multipliers(a: pj.Trajectory, b: pj.Trajectory):
     assert a.multipliers is not None and b.multipliers is not None
     assert len(a.multipliers) == len(b.multipliers)
-    for x, y in zip(a.multipliers, b.multipliers):
+    for x, y in zip(a.multipliers, b.multipliers, strict=True):
         assert x.dtype == y.dtype and x.shape == y.shape
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
 

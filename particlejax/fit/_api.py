@@ -296,8 +296,9 @@ def fit(
             )
         if not _time_invariant(resolved, start):
             raise ValueError(
-                "shooting: the scene has time-dependent forces; multiple shooting "
-                "restarts each segment's clock, so it needs forces independent of t"
+                "shooting: the scene has time-dependent forces or constraints; "
+                "multiple shooting restarts each segment's clock, so it needs a "
+                "scene independent of t"
             )
         L = math.ceil((T - 1) / shooting)
         # Segment s covers frames s L .. (s + 1) L; frames past the data are

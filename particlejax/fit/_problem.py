@@ -331,7 +331,10 @@ def _map2(fn, q, v):
 
 
 def _time_invariant(scene: Scene, state: State) -> bool:
-    """True when the applied forces do not change with t (checked at one state)."""
+    """True when neither a constraint nor an applied force changes with t (the
+    forces checked at one state)."""
+    if any(c.depends_on_time for c in scene.constraints):
+        return False
     q, v = state[0][0], state[1][0]
     f = lambda t: applied_force(scene, t, State(q, v))
     with jax.ensure_compile_time_eval():
