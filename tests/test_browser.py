@@ -2,6 +2,8 @@
 headless Chromium driven by playwright. Without a browser these tests fail, saying
 how to install one (CI installs it: .ci/run)."""
 
+import time
+
 import numpy as np
 import pytest
 
@@ -157,9 +159,15 @@ def test_the_live_view(chrome, tmp_path):
         # the pointer's point lies in the plane through the particle facing us
         drawn = to_pixels(geometry, target[None], geometry["view"], width)[0]
         assert np.allclose(drawn, goal, atol=1.0)
-        front.pump(1.0)
         far = np.linalg.norm(held - target)  # where it was pressed
-        near = np.linalg.norm(np.asarray(w.state.q[i]) - target)
+        # Frames arrive as fast as the machine allows: wait for the pull (up to
+        # 20 s of wall time on a loaded machine), not for a fixed time.
+        deadline = time.monotonic() + 20.0
+        while True:
+            front.pump(0.25)
+            near = np.linalg.norm(np.asarray(w.state.q[i]) - target)
+            if near < 0.1 * far or time.monotonic() > deadline:
+                break
         assert far > 0.1 and near < 0.1 * far, (far, near)
         c = float(pj.violation(w.scene, w.state)[0])
         tol, _ = _manifold_tolerance(w.state.q, w.state.v)
@@ -173,10 +181,13 @@ def test_the_live_view(chrome, tmp_path):
         low = float(np.mean(np.asarray(w.state.q)[:, 1]))
         page.focus(".pj-param[name=g]")
         page.keyboard.press("Home")  # the slider's low end: g times -2
-        front.pump(1.0)
+        front.pump(0.5)
         assert w._core.values["g"] == -2.0
         assert float(w.scene.forces[0].g[1]) == pytest.approx(2 * 9.81)
-        assert float(np.mean(np.asarray(w.state.q)[:, 1])) > low + 0.05  # it rises
+        deadline = time.monotonic() + 20.0  # it rises, as fast as frames arrive
+        while float(np.mean(np.asarray(w.state.q)[:, 1])) <= low + 0.05:
+            assert time.monotonic() < deadline, "the cloth did not rise"
+            front.pump(0.25)
 
         page.click(".pj-play")  # pause
         front.pump(0.2)
