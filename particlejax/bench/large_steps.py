@@ -1,13 +1,16 @@
 """Large steps: the rod cloth at animation frame rate (dt = 1/60 s).
 
     python -m particlejax.bench.large_steps [--sizes 32 100] [--seconds 10 1]
-        [--repeats 1] [--strain 5e-4] [--no-rk4] [--no-mujoco] [--out DIR]
+        [--substeps 10 10] [--solve-rtol 0.1] [--repeats 1] [--strain 1e-3]
+        [--no-rk4] [--no-mujoco] [--out DIR]
 
 For each n x n rod cloth (`pj.scenes.cloth(n, n)`, float64): `pj.FastProjection`
-at dt = 1/60 with the projection tolerance set to a relative rod strain of
-`--strain`: wall time per frame (median of the repeats, compile excluded), the
-largest rod strain at any frame, and the Newton iterations per projection and CG
-iterations per multiplier solve (measured on a sample of frames). Beside it, in
+at dt = 1/60 with `--substeps` sub-steps a frame, its Newton directions solved
+to the relative residual `--solve-rtol`, and the projection tolerance set to a
+relative rod strain of `--strain`: wall time per frame (median of the repeats,
+compile excluded), the largest rod strain at any frame, and the Newton
+iterations per sub-step's projection and CG iterations per multiplier solve
+(measured on a sample of frames). Beside it, in
 the same run: `pj.RK4()` at its largest stable dt from a short list (per frame
 of 1/60 s), and MuJoCo's own flex cloth with the same points, total mass and two
 corner pins (`flexcomp` grid, elastic stretch, its `discrete` integrator),
@@ -36,7 +39,14 @@ def _strain(scene, q):
 
 
 def fast_projection(
-    n: int, seconds: float, strain: float, repeats: int, max_iters=200, log=print
+    n: int,
+    seconds: float,
+    strain: float,
+    repeats: int,
+    max_iters=30,
+    substeps=10,
+    solve_rtol=0.1,
+    log=print,
 ):
     """FastProjection on the n x n rod cloth for `seconds` at dt = 1/60."""
     import jax
@@ -45,7 +55,12 @@ def fast_projection(
 
     scene, state0 = pj.scenes.cloth(n, n)
     spacing = float(scene.constraints[1].length[0])
-    solver = pj.FastProjection(tol=strain * spacing, max_iters=max_iters)
+    solver = pj.FastProjection(
+        tol=strain * spacing,
+        max_iters=max_iters,
+        substeps=substeps,
+        solve_rtol=solve_rtol,
+    )
     run = lambda: pj.simulate(scene, state0, seconds, FRAME, solver=solver, throw=False)
     start = time.perf_counter()
     traj = jax.block_until_ready(run())
@@ -63,6 +78,8 @@ def fast_projection(
         "method": "FastProjection",
         "n": n,
         "dt": FRAME,
+        "substeps": substeps,
+        "solve_rtol": solve_rtol,
         "seconds": seconds,
         "completed": ok,
         "failed_at": None if ok else float(traj.status.t),
@@ -76,8 +93,8 @@ def fast_projection(
 
 
 def _iterations(scene, traj, solver, samples: int = 12):
-    """Newton iterations per projection and CG iterations per solve, re-run from
-    `samples` saved frames."""
+    """Newton iterations per sub-step's projection and CG iterations per solve,
+    re-run (one sub-step) from `samples` saved frames."""
     import jax
     import jax.numpy as jnp
 
@@ -88,14 +105,15 @@ def _iterations(scene, traj, solver, samples: int = 12):
     scene = scene.resolved(3)
     w = scene.inverse_mass[:, None]
     tol = solver.tol
+    h = FRAME / solver.substeps
 
     @jax.jit
     def one(q0, v0):
         state = pj.State(q0, v0)
-        q = q0 + FRAME * (v0 + FRAME * w * pj.applied_force(scene, 0.0, state))
-        _, _, k = _fast_projection(scene, q, tol, solver.max_iters)
+        q = q0 + h * (v0 + h * w * pj.applied_force(scene, 0.0, state))
+        _, _, k = _fast_projection(scene, q, tol, solver.max_iters, solver.solve_rtol)
         jac = _base.jacobian(scene, q)
-        return k, _base.solve(scene, jac, jac.C)[1].iterations
+        return k, _base.solve(scene, jac, jac.C, solver.solve_rtol)[1].iterations
 
     rows = np.unique(np.linspace(0, len(traj) - 2, samples).astype(int))
     newton, cg = zip(*(one(traj.q[r], traj.v[r]) for r in rows), strict=True)
@@ -201,14 +219,17 @@ def main(argv=None) -> int:
     p.add_argument("--sizes", type=int, nargs="+", default=[32, 100])
     p.add_argument("--seconds", type=float, nargs="+", default=[10.0, 1.0])
     p.add_argument("--rk4-seconds", type=float, default=0.5)
-    p.add_argument("--strain", type=float, default=5e-4)
+    p.add_argument("--strain", type=float, default=1e-3)
+    p.add_argument("--substeps", type=int, nargs="+", default=[10])
+    p.add_argument("--solve-rtol", type=float, default=0.1)
     p.add_argument("--repeats", type=int, default=1)
-    p.add_argument("--max-iters", type=int, default=200)
+    p.add_argument("--max-iters", type=int, default=30)
     p.add_argument("--no-rk4", action="store_true")
     p.add_argument("--no-mujoco", action="store_true")
     p.add_argument("--out", default="bench-results")
     args = p.parse_args(argv)
     seconds = args.seconds + args.seconds[-1:] * (len(args.sizes) - len(args.seconds))
+    subs = args.substeps + args.substeps[-1:] * (len(args.sizes) - len(args.substeps))
 
     import jax
 
@@ -216,8 +237,12 @@ def main(argv=None) -> int:
     rows = []
     load = os.getloadavg()[0]
     print(f"large steps: load average {load:.1f} on {os.cpu_count()} cores", flush=True)
-    for n, s in zip(args.sizes, seconds, strict=False):
-        rows.append(fast_projection(n, s, args.strain, args.repeats, args.max_iters))
+    for n, s, k in zip(args.sizes, seconds, subs, strict=False):
+        rows.append(
+            fast_projection(
+                n, s, args.strain, args.repeats, args.max_iters, k, args.solve_rtol
+            )
+        )
         if not args.no_mujoco:
             row = mujoco_flex(n, s)
             if row is not None:
@@ -228,6 +253,7 @@ def main(argv=None) -> int:
         "load_average": load,
         "strain_tolerance": args.strain,
         "max_iters": args.max_iters,
+        "solve_rtol": args.solve_rtol,
         "rows": rows,
     }
     os.makedirs(args.out, exist_ok=True)

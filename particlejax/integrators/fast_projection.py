@@ -23,11 +23,23 @@ class FastProjection(_base.AbstractProjection):
 
     until max |C(q_k)| <= tol (q1 = that q_k); P(q) is the M-orthogonal projection
     onto J(q) v = 0. Each iteration is one multiplier solve (`scene.multipliers`:
-    the sparse CG with its preconditioner for cloths); the iterations converge
-    quadratically from a predictor close to the manifold, but only linearly where
-    J W J^T is nearly singular (a pinned row of rods pulled nearly taut, as the
-    first row of `pj.scenes.cloth` under its weight): there each frame can take
-    many iterations, and `max_iters` must be raised (README, "Large steps").
+    the sparse CG with its preconditioner for cloths). The iterations converge
+    quadratically only from a predictor close to the manifold; on a taut cloth
+    (tension T, particle mass m, rod length l) they contract at best by about
+    rho = h^2 T / (m l) per iteration, because the Lagrangian's curvature term
+    that Newton's J W J^T leaves out grows as h^2: at one step of 1/60 s on
+    `pj.scenes.cloth(32, 32)` rho is about 40 and the iterations wander.
+
+    Sub-steps are the remedy ("small steps", Macklin et al. 2019): `substeps=k`
+    takes each step of h as k sub-steps of h / k, each projected to `tol`, so
+    rho falls as 1 / k^2 and each sub-step needs one or two iterations. The
+    inner sub-steps take v = (q1 - q0) / (h / k) without the projection P (the
+    next sub-step's projection corrects it); the step's last one projects, so
+    every state diffrax saves has C = 0 to tol and J v = 0 to the solve's
+    accuracy. `solve_rtol` lets each Newton direction be solved to a loose
+    relative residual (`MultiplierSolver.loosened`: CG stops early and skips its
+    refinement), as an inexact Newton method may: the next iteration corrects
+    the direction's error, and `tol` is still checked on C itself.
 
     When to pick it: taut constrained scenes at large steps, a rod cloth at
     animation frame rates (dt = 1/60) above all. Taking the direction at the end
@@ -37,10 +49,17 @@ class FastProjection(_base.AbstractProjection):
     and energy is lost (numerical damping grows with h), so prefer `pj.RATTLE()`
     or `pj.RK4()` where accuracy or energy matters and the step is small enough.
 
-    tol: the max |C| each step must meet, in the residual's units (a length for
-    rods); None means eps**0.75 times (1 + max |q|).
-    max_iters: Newton iterations per step before the step fails (a solver failure
-    that `pj.simulate` reports with its time).
+    tol: the max |C| each sub-step must meet, in the residual's units (a length
+    for rods, so tol = strain * length bounds a rod's relative strain); None
+    means eps**0.75 times (1 + max |q|).
+    max_iters: Newton iterations per sub-step before the step fails (a solver
+    failure that `pj.simulate` reports with its time; it never returns a state
+    that misses `tol`).
+    substeps: sub-steps per step, k >= 1 (1: Goldenthal's step as published).
+    solve_rtol: relative residual of the multiplier solves, in (0, 1); None
+    solves them as the scene's solver is configured. Cloths at frame rate:
+    `pj.FastProjection(tol=1e-3 * length, substeps=10, solve_rtol=0.1)`
+    (README, "Large steps").
 
     Not differentiable (`jax.grad` and `jax.jvp` raise a ValueError that says
     why): the iteration's limit is not the root of one equation, so there is
@@ -49,37 +68,42 @@ class FastProjection(_base.AbstractProjection):
 
     tol: float | None = eqx.field(static=True, default=None)
     max_iters: int = eqx.field(static=True, default=20)
+    substeps: int = eqx.field(static=True, default=1)
+    solve_rtol: float | None = eqx.field(static=True, default=None)
 
     def __check_init__(self):
-        _base.check_options("FastProjection", self.tol, self.max_iters)
+        _base.check_options(
+            "FastProjection", self.tol, self.max_iters, self.substeps, self.solve_rtol
+        )
 
     def order(self, terms):
         return 1
 
-    def step(self, terms, t0, t1, y0, args, solver_state, made_jump):
-        del solver_state, made_jump, args
-        scene = _base.scene_of(terms, "FastProjection")
+    def _substep(self, scene, t0, t1, y0, warm, last):
         h = t1 - t0
         w = scene.inverse_mass[:, None]
         q0, v0 = y0.q, y0.v
         v_free = v0 + h * w * applied_force(scene, t0, y0)
         q_pred = q0 + h * v_free
         if not scene.constraints or _base.jacobian(scene, q0).m == 0:
-            y1 = State(q_pred, v_free)
-            return self._finish(y0, y1, _base.outcome(jnp.zeros(()), 1.0))
+            return State(q_pred, v_free), jnp.zeros((), q0.dtype), 1.0, warm
         tol = _base.default_tol(q0) if self.tol is None else self.tol
-        q1, error = _no_reverse(scene, q_pred, tol, self.max_iters)
-        v1 = _base.project_velocity(scene, q1, (q1 - q0) / h)
-        return self._finish(y0, State(q1, v1), _base.outcome(error, tol))
+        q1, error = _no_reverse(scene, q_pred, tol, self.max_iters, self.solve_rtol)
+        v1 = (q1 - q0) / h
+        if last:
+            v1 = _base.project_velocity(scene, q1, v1, self.solve_rtol)
+        return State(q1, v1), error, tol, warm
 
 
-def _no_reverse(scene, q, tol, max_iters):
+def _no_reverse(scene, q, tol, max_iters, solve_rtol=None):
     """`_fast_projection` of q, with a derivative that raises instead of unrolling
     the iterations (`REVERSE_MODE` says why)."""
     frozen = jax.tree_util.tree_map(
         lambda x: jax.lax.stop_gradient(x) if eqx.is_inexact_array(x) else x, scene
     )
-    q1, error, _ = _fast_projection(frozen, jax.lax.stop_gradient(q), tol, max_iters)
+    q1, error, _ = _fast_projection(
+        frozen, jax.lax.stop_gradient(q), tol, max_iters, solve_rtol
+    )
     arrays = [x for x in jax.tree_util.tree_leaves(scene) if eqx.is_inexact_array(x)]
     return q1 + _refuse(q, arrays), error
 
@@ -107,7 +131,7 @@ REVERSE_MODE = (
 )
 
 
-def _fast_projection(scene, q, tol, max_iters):
+def _fast_projection(scene, q, tol, max_iters, solve_rtol=None):
     """q on C = 0 by Newton steps along W J(q_k)^T; the final max |C|; the steps.
 
     Each step is shortened (halved, at most `HALVINGS` times) until it lowers
@@ -124,7 +148,7 @@ def _fast_projection(scene, q, tol, max_iters):
     def body(carry):
         q, err, k = carry
         jac = _base.jacobian(scene, q)
-        x, _ = _base.solve(scene, jac, jac.C)
+        x, _ = _base.solve(scene, jac, jac.C, solve_rtol)
         dq = w * jac.rmv(x)
 
         def shorter(c):

@@ -3,7 +3,6 @@ directions taken at the start of the step."""
 
 from __future__ import annotations
 
-import diffrax
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -44,23 +43,31 @@ class RATTLE(_base.AbstractProjection):
     transverse modes there (w h >> 2) make the start-of-step direction unstable
     (the Newton iteration stops converging); use `pj.FastProjection()`.
 
-    tol: the max |C| each step must meet, in the residual's units (a length for
-    rods); None means eps**0.75 times (1 + max |q|).
-    max_iters: Newton iterations per step before the step fails.
+    tol: the max |C| each (sub-)step must meet, in the residual's units (a length
+    for rods); None means eps**0.75 times (1 + max |q|).
+    max_iters: Newton iterations per (sub-)step before the step fails.
+    substeps: each step of h is taken as this many RATTLE steps of h / substeps
+    (each projected, symplectic as a whole): frame-rate output from steps the
+    scene's frequencies allow.
+    solve_rtol: relative residual of the Newton iterations' multiplier solves,
+    in (0, 1) (`MultiplierSolver.loosened`); None solves them as the scene's
+    solver is configured. The implicit derivative's solves stay exact.
     """
 
     tol: float | None = eqx.field(static=True, default=None)
     max_iters: int = eqx.field(static=True, default=50)
+    substeps: int = eqx.field(static=True, default=1)
+    solve_rtol: float | None = eqx.field(static=True, default=None)
 
     def __check_init__(self):
-        _base.check_options("RATTLE", self.tol, self.max_iters)
+        _base.check_options(
+            "RATTLE", self.tol, self.max_iters, self.substeps, self.solve_rtol
+        )
 
     def order(self, terms):
         return 2
 
-    def step(self, terms, t0, t1, y0, args, solver_state, made_jump):
-        del solver_state, made_jump, args
-        scene = _base.scene_of(terms, "RATTLE")
+    def _substep(self, scene, t0, t1, y0, warm, last):
         h = t1 - t0
         w = scene.inverse_mass[:, None]
         q0, v0 = y0.q, y0.v
@@ -68,21 +75,22 @@ class RATTLE(_base.AbstractProjection):
         q_tilde = q0 + h * v0 + (0.5 * h * h) * w * F0
         jac0 = _base.jacobian(scene, q0, v0)
         if jac0.m == 0:
-            q1, result = q_tilde, diffrax.RESULTS.successful
+            q1, error, tol = q_tilde, jnp.zeros((), q0.dtype), 1.0
         else:
             tol = _base.default_tol(q0) if self.tol is None else self.tol
-            mu, error = _shake(scene, q_tilde, jac0, tol, self.max_iters)
+            mu, error = _shake(
+                scene, q_tilde, jac0, tol, self.max_iters, self.solve_rtol
+            )
             q1 = q_tilde + w * jac0.rmv(mu)
-            result = _base.outcome(error, tol)
         v_half = (q1 - q0) / h
         F1 = applied_force(scene, t1, State(q1, v_half))
         v1 = v_half + (0.5 * h) * w * F1
         if jac0.m > 0:
-            v1 = _base.project_velocity(scene, q1, v1)
-        return self._finish(y0, State(q1, v1), result)
+            v1 = _base.project_velocity(scene, q1, v1, self.solve_rtol)
+        return State(q1, v1), error, tol, warm
 
 
-def _shake(scene, q_tilde, jac0, tol, max_iters):
+def _shake(scene, q_tilde, jac0, tol, max_iters, solve_rtol=None):
     """mu, shape (m,), with C(q~ + W J0^T mu) = 0, and the final max |C|.
 
     Newton iterations with the fixed matrix J0 W J0^T; its true Jacobian is
@@ -98,6 +106,9 @@ def _shake(scene, q_tilde, jac0, tol, max_iters):
     def precondition(r):
         return _base.solve(scene, jac0, r)[0]
 
+    def direction(r):
+        return _base.solve(scene, jac0, r, solve_rtol)[0]
+
     def newton(f, mu0):
         def cond(carry):
             _, r, k = carry
@@ -106,7 +117,7 @@ def _shake(scene, q_tilde, jac0, tol, max_iters):
 
         def body(carry):
             mu, r, k = carry
-            mu = mu - precondition(r)
+            mu = mu - direction(r)
             return mu, f(mu), k + 1
 
         mu, r, _ = jax.lax.while_loop(cond, body, (mu0, f(mu0), jnp.array(0)))

@@ -70,6 +70,13 @@ class MultiplierSolver(eqx.Module):
         unchanged."""
         return self
 
+    def loosened(self, rtol: float) -> MultiplierSolver:
+        """This solver for systems that need only a relative residual `rtol`
+        (the Newton directions of a projection, corrected by the next
+        iteration): an iterative solver stops earlier; a direct one (the
+        default) returns itself."""
+        return self
+
     def suits(self, structure: Structure) -> bool:
         """Whether `pj.Auto()` should pick this solver for this structure (asked
         only of solvers with an `auto_priority`)."""

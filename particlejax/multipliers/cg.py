@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from typing import ClassVar
 
 import equinox as eqx
@@ -34,6 +35,9 @@ class CG(MultiplierSolver):
     raise: `Info.converged` (see `pj.solve_info`) reports it.
     sparse: False keeps the matrix-free products and Jacobi even where a
     `Pattern` could be found.
+    refine: True (the default) follows the solve with one refinement solve that
+    removes the Tikhonov regularisation's bias (about eps relative); False skips
+    it, for solves that need less accuracy than that (`loosened`).
     pattern: attached by `prepare`; leave it None.
     """
 
@@ -44,6 +48,7 @@ class CG(MultiplierSolver):
     atol: float | None = eqx.field(static=True, default=None)
     max_steps: int | None = eqx.field(static=True, default=None)
     sparse: bool = eqx.field(static=True, default=True)
+    refine: bool = eqx.field(static=True, default=True)
     pattern: Pattern | None = None
 
     def __check_init__(self):
@@ -63,6 +68,12 @@ class CG(MultiplierSolver):
             and self.max_steps > 0
         ):
             raise ValueError(f"CG.max_steps: must be an int > 0, got {self.max_steps}")
+
+    def loosened(self, rtol):
+        """This CG stopping at the relative residual `rtol` (or its own, if
+        tighter), without the refinement solve."""
+        loose = float(rtol) if self.rtol is None else max(float(rtol), self.rtol)
+        return dataclasses.replace(self, rtol=loose, atol=loose, refine=False)
 
     def prepare(self, structure):
         """This CG with the sparsity `Pattern` of A attached when there is one
@@ -139,6 +150,9 @@ class CG(MultiplierSolver):
             return sol.value * scale, sol
 
         x1, first = solve(b)
+        if not self.refine:
+            converged = first.result == lx.RESULTS.successful
+            return x1, Info(first.stats["num_steps"], converged)
         dx, refine = solve(eps * D * x1)
         steps = first.stats["num_steps"] + refine.stats["num_steps"]
         ok = (first.result == lx.RESULTS.successful) & (
