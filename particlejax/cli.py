@@ -72,6 +72,11 @@ SOLVERS = {
 }
 RTOL, ATOL = 1e-6, 1e-8  # the adaptive solvers' defaults
 
+# Scenes whose default solver is the large-step fast-projection, at this --dt (a
+# rod cloth: RK4 needs dt ~ 1e-3 there and still blows up on big cloths).
+LARGE_STEPS = {"cloth": 1 / 60}
+LARGE_STEP_STRAIN = 1e-3  # the rod strain the default fast-projection holds
+
 # Scene parameters the command line sets by an option of its own, not -p.
 OWN_OPTIONS = {"multipliers": "--multipliers", "solver": "--multipliers"}
 
@@ -272,7 +277,11 @@ def _run_epilog() -> str:
         "parameters -p KEY=VALUE sets, with their defaults:",
     ]
     for name, (what, t1, dt, _) in SCENES.items():
-        lines.append(f"  {name:16s} {what}; --t1 {t1:g} --dt {dt:g}")
+        if name in LARGE_STEPS:  # the default solver's own step
+            dt = f"{dt:g} (fast-projection: {LARGE_STEPS[name]:.4g})"
+        else:
+            dt = f"{dt:g}"
+        lines.append(f"  {name:16s} {what}; --t1 {t1:g} --dt {dt}")
         params = " ".join(f"{k}={v[1]}" for k, v in scene_parameters(name).items())
         lines += textwrap.wrap(
             params, 86, initial_indent=" " * 19, subsequent_indent=" " * 19
@@ -330,10 +339,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     run.add_argument(
         "--solver",
-        default="rk4",
+        default=None,
         choices=list(SOLVERS),
         metavar="NAME",
-        help=f"ODE solver: {', '.join(SOLVERS)} (default rk4)",
+        help=f"ODE solver: {', '.join(SOLVERS)} (default rk4; for the rod cloth "
+        "fast-projection at --dt 1/60, with sub-steps from the cloth's size and "
+        f"a tolerance of {LARGE_STEP_STRAIN:g} rod strain, see README 'Large "
+        "steps')",
     )
     run.add_argument(
         "--multipliers",
@@ -657,12 +669,49 @@ def _solver(name: str, rtol: float | None, atol: float | None):
     return solver, controller
 
 
+def _large_step_solver(scene, dt: float):
+    """pj.FastProjection for a rod cloth at dt: tol = LARGE_STEP_STRAIN of the
+    shortest rod, and k sub-steps so that rho = (dt / k)^2 T / (m l) <= 0.4, the
+    Newton iteration's contraction (README, 'Large steps'), with T half the
+    cloth's weight, m the lightest particle and l the shortest rod."""
+    import numpy as np
+
+    import particlejax as pj
+
+    rods = [c for c in scene.constraints if isinstance(c, pj.Rod)]
+    if not rods:
+        return pj.FastProjection()
+    length = min(float(np.min(np.asarray(r.length))) for r in rods)
+    mass = np.asarray(scene.mass)
+    g = [
+        np.linalg.norm(np.asarray(f.g))
+        for f in scene.forces
+        if isinstance(f, pj.Gravity)
+    ]
+    tension = 0.5 * float(np.sum(mass[np.isfinite(mass)])) * float(sum(g) or 9.81)
+    rho = dt * dt * tension / (float(np.min(mass)) * length)
+    return pj.FastProjection(
+        tol=LARGE_STEP_STRAIN * length,
+        max_iters=100,
+        substeps=max(1, math.ceil(math.sqrt(rho / 0.4))),
+        solve_rtol=0.1,
+    )
+
+
 def run(args, clock: _Clock | None = None) -> int:
     """`particlejax run`: simulate, summarise, write the movie."""
     clock = clock or _Clock()
+    large = args.scene in LARGE_STEPS and not any(
+        key == "links" and value != "rods" for key, value, _ in args.param
+    )
+    if args.solver is None:
+        args.solver = "fast-projection" if large else "rk4"
+    large = large and args.solver == "fast-projection"
     _check_options(args)
     out = _check_out(args)
     _, t1_default, dt_default, trail = SCENES[args.scene]
+    if large:
+        dt_default = LARGE_STEPS[args.scene]
     t1 = args.t1 or t1_default
     dt = args.dt or dt_default
     if dt >= t1:
@@ -693,6 +742,8 @@ def run(args, clock: _Clock | None = None) -> int:
 
     scene, state0 = _make_scene(args.scene, params, args.multipliers)
     solver, controller = _solver(args.solver, args.rtol, args.atol)
+    if large:
+        solver = _large_step_solver(scene, dt)
     steps = math.ceil(t1 / dt)
     # Rows at four times the movie's frame rate: plenty for the frames and the
     # summary, without keeping every step of a long run.
@@ -743,6 +794,11 @@ def run(args, clock: _Clock | None = None) -> int:
         )
     taken = int(traj.status.steps)
     how = args.solver
+    if large:
+        how += (
+            f" with {solver.substeps} sub-steps a step, tolerance "
+            f"{LARGE_STEP_STRAIN:g} rod strain"
+        )
     if scene.constraints:
         how += f", multipliers {type(scene.resolved(state0.d).multipliers).__name__}"
     summary = (

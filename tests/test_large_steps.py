@@ -82,7 +82,13 @@ def _pendulum_reference(t1, length=1.0, g=9.81, angle=np.pi / 2):
 
 
 @pytest.mark.parametrize(
-    "solver, order", [(pj.RATTLE(tol=1e-13), 2), (pj.FastProjection(tol=1e-13), 1)]
+    "solver, order",
+    [
+        (pj.RATTLE(tol=1e-13), 2),
+        (pj.FastProjection(tol=1e-13), 1),
+        (pj.RATTLE(tol=1e-13, substeps=3), 2),
+        (pj.FastProjection(tol=1e-13, substeps=3), 1),
+    ],
 )
 def test_convergence_order_on_the_pendulum(solver, order):
     scene, state0 = pj.scenes.pendulum()
@@ -174,11 +180,94 @@ def test_refuses_a_term_without_a_scene(solver):
 
 
 @pytest.mark.parametrize(
-    "make", [lambda: pj.RATTLE(tol=-1.0), lambda: pj.FastProjection(max_iters=0)]
+    "make",
+    [
+        lambda: pj.RATTLE(tol=-1.0),
+        lambda: pj.FastProjection(max_iters=0),
+        lambda: pj.FastProjection(substeps=0),
+        lambda: pj.RATTLE(substeps=2.0),
+        lambda: pj.RATTLE(solve_rtol=1.0),
+        lambda: pj.FastProjection(solve_rtol=0.0),
+    ],
 )
 def test_bad_options_are_refused(make):
-    with pytest.raises(ValueError, match=r"\.(tol|max_iters)"):
+    with pytest.raises(ValueError, match=r"\.(tol|max_iters|substeps|solve_rtol):"):
         make()
+
+
+# --- sub-steps and inexact solves ------------------------------------------------
+
+
+def test_cloth_substeps_hold_the_strain_at_every_frame():
+    # Each frame of 1/60 s as 4 projected sub-steps, Newton directions solved to a
+    # relative residual of 0.1: the strain tolerance still holds at every frame
+    # (it is checked on C itself), where RK4 at this step blows up (the first
+    # test) and the cloth swings.
+    scene, state0 = pj.scenes.cloth(8, 8)
+    length = float(scene.constraints[1].length[0])
+    strain = 1e-3
+    solver = pj.FastProjection(tol=strain * length, substeps=4, solve_rtol=0.1)
+    traj = pj.simulate(scene, state0, 1.0, 1 / 60, solver=solver)
+    assert int(traj.status.code) == OK
+    assert len(traj.t) == 61  # the frames asked for, not the sub-steps
+    assert float(jnp.max(rod_strain(scene, traj.q))) <= strain
+    assert float(jnp.max(jnp.abs(traj.q[-1] - state0.q))) > 0.1
+
+
+def test_rattle_substeps_are_the_smaller_steps():
+    # RATTLE(substeps=4) at dt is RATTLE at dt / 4, saved every 4th step.
+    scene, state0 = pj.scenes.chain(3)
+    tol = 1e-13
+    big = pj.simulate(scene, state0, 0.4, 0.02, solver=pj.RATTLE(tol=tol, substeps=4))
+    small = pj.simulate(
+        scene, state0, 0.4, 0.005, solver=pj.RATTLE(tol=tol), save_every=4
+    )
+    np.testing.assert_allclose(big.t, small.t, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(big.q, small.q, rtol=0, atol=1e-11)
+    np.testing.assert_allclose(big.v, small.v, rtol=0, atol=1e-10)
+
+
+def test_fast_projection_substeps_save_states_on_the_manifold():
+    # The inner sub-steps skip the velocity projection; the saved states have it.
+    scene, state0 = pj.scenes.chain(4)
+    tol = 1e-12
+    solver = pj.FastProjection(tol=tol, substeps=5)
+    traj = pj.simulate(scene, state0, 1.0, 0.05, solver=solver)
+    c, cdot = max_violation(scene, traj)
+    assert c <= tol
+    assert cdot <= 1e-9
+
+
+def test_a_substep_that_misses_the_tolerance_fails_the_step():
+    # One Newton iteration cannot reach 1e-14 from the predictor: every sub-step
+    # misses it, and the rollout says so instead of returning the state.
+    scene, state0 = pj.scenes.chain(3)
+    solver = pj.FastProjection(tol=1e-14, max_iters=1, substeps=3)
+    traj = pj.simulate(scene, state0, 0.5, 0.05, solver=solver, throw=False)
+    assert int(traj.status.code) == SOLVER_FAILED
+    with pytest.raises(pj.SimulationError, match="did not converge"):
+        pj.simulate(scene, state0, 0.5, 0.05, solver=solver)
+
+
+def test_loosened_cg_stops_early_and_direct_solvers_stay_exact():
+    scene, state0 = pj.scenes.cloth(6, 6, multipliers=pj.CG())
+    scene = scene.resolved(3)
+    cg = scene.multipliers
+    assert isinstance(cg, pj.CG)
+    q = state0.q + 1e-3 * jnp.asarray(np.random.default_rng(1).normal(size=(36, 3)))
+    jac = pj.multipliers.linearize(scene.constraints, q, jnp.zeros_like(q))
+    w = scene.inverse_mass
+    b = jac.C
+    exact, info = cg.solve(jac, w, b)
+    loose = cg.loosened(1e-2)
+    assert loose.rtol == 1e-2 and not loose.refine
+    x, loose_info = loose.solve(jac, w, b)
+    assert int(loose_info.iterations) < int(info.iterations)
+    residual = jac.mv(w[:, None] * jac.rmv(x)) - b
+    assert float(jnp.max(jnp.abs(residual))) <= 2e-2 * float(jnp.max(jnp.abs(b)))
+    assert float(jnp.max(jnp.abs(residual))) > 1e-10  # it did stop early
+    assert pj.Dense().loosened(0.1) == pj.Dense()
+    assert cg.loosened(1e-20).rtol == cg.loosened(1e-20).atol == 1e-20
 
 
 # --- gradients -----------------------------------------------------------------
@@ -216,9 +305,11 @@ def _loss(p, solver):
     return jnp.sum(w * traj.q) + 0.1 * jnp.sum(w * traj.v)
 
 
-def test_rattle_gradients_match_central_differences():
+@pytest.mark.parametrize(
+    "solver", [pj.RATTLE(tol=1e-14), pj.RATTLE(tol=1e-14, substeps=2, solve_rtol=0.1)]
+)
+def test_rattle_gradients_match_central_differences(solver):
     p = {k: jnp.asarray(v) for k, v in PARAMETERS.items()}
-    solver = pj.RATTLE(tol=1e-14)
     f = jax.jit(lambda p: _loss(p, solver))
     grad = jax.jit(jax.grad(lambda p: _loss(p, solver)))(p)
     for key, value in PARAMETERS.items():

@@ -158,6 +158,7 @@ class AbstractProjection(diffrax.AbstractSolver):
 
             def one(carry, j):
                 y, warm, worst = carry
+                j = j.astype(jnp.result_type(h))
                 y, error, tol, warm = self._substep(
                     scene, t0 + j * h, t0 + (j + 1) * h, y, warm, False
                 )
