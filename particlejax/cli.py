@@ -669,6 +669,16 @@ def _solver(name: str, rtol: float | None, atol: float | None):
     return solver, controller
 
 
+def _pick_solver(args) -> tuple[str, bool]:
+    """(--solver's name, whether it is the large-step solver of a LARGE_STEPS
+    scene): without --solver, fast-projection for a rod cloth, rk4 otherwise."""
+    rods = args.scene in LARGE_STEPS and not any(
+        key == "links" and value != "rods" for key, value, _ in args.param
+    )
+    name = args.solver or ("fast-projection" if rods else "rk4")
+    return name, rods and name == "fast-projection"
+
+
 def _large_step_solver(scene, dt: float):
     """pj.FastProjection for a rod cloth at dt: tol = LARGE_STEP_STRAIN of the
     shortest rod, and k sub-steps so that rho = (dt / k)^2 T / (m l) <= 0.4, the
@@ -701,12 +711,7 @@ def _large_step_solver(scene, dt: float):
 def run(args, clock: _Clock | None = None) -> int:
     """`particlejax run`: simulate, summarise, write the movie."""
     clock = clock or _Clock()
-    large = args.scene in LARGE_STEPS and not any(
-        key == "links" and value != "rods" for key, value, _ in args.param
-    )
-    if args.solver is None:
-        args.solver = "fast-projection" if large else "rk4"
-    large = large and args.solver == "fast-projection"
+    args.solver, large = _pick_solver(args)
     _check_options(args)
     out = _check_out(args)
     _, t1_default, dt_default, trail = SCENES[args.scene]

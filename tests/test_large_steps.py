@@ -270,6 +270,23 @@ def test_loosened_cg_stops_early_and_direct_solvers_stay_exact():
     assert cg.loosened(1e-20).rtol == cg.loosened(1e-20).atol == 1e-20
 
 
+def test_cli_runs_the_rod_cloth_with_fast_projection_by_default():
+    from particlejax import cli
+
+    parse = lambda *words: cli.build_parser().parse_args(["run", *words])
+    assert cli._pick_solver(parse("cloth")) == ("fast-projection", True)
+    assert cli._pick_solver(parse("cloth", "--solver", "rk4")) == ("rk4", False)
+    assert cli._pick_solver(parse("cloth", "-p", "links=springs")) == ("rk4", False)
+    assert cli._pick_solver(parse("chain")) == ("rk4", False)
+    # Sub-steps so that rho = (dt / k)^2 T / (m l) <= 0.4, T half the weight.
+    for n, k in ((8, 2), (32, 11)):
+        scene, _ = pj.scenes.cloth(n, n)
+        solver = cli._large_step_solver(scene, 1 / 60)
+        rho = (1 / 60) ** 2 * 0.5 * 9.81 * n * n * (n - 1)
+        assert solver.substeps == k == int(np.ceil(np.sqrt(rho / 0.4)))
+        assert solver.tol == pytest.approx(1e-3 / (n - 1))
+
+
 # --- gradients -----------------------------------------------------------------
 
 PARAMETERS = {

@@ -43,7 +43,7 @@ def fast_projection(
     seconds: float,
     strain: float,
     repeats: int,
-    max_iters=30,
+    max_iters=100,
     substeps=10,
     solve_rtol=0.1,
     log=print,
@@ -223,7 +223,7 @@ def main(argv=None) -> int:
     p.add_argument("--substeps", type=int, nargs="+", default=[10])
     p.add_argument("--solve-rtol", type=float, default=0.1)
     p.add_argument("--repeats", type=int, default=1)
-    p.add_argument("--max-iters", type=int, default=30)
+    p.add_argument("--max-iters", type=int, default=100)
     p.add_argument("--no-rk4", action="store_true")
     p.add_argument("--no-mujoco", action="store_true")
     p.add_argument("--out", default="bench-results")
