@@ -340,7 +340,7 @@ class Pin(LocalConstraint):
         return x[0] - at
 
     def reaction(self, lam):
-        return lam.reshape(self.i.shape[0], -1)
+        return lam.reshape(self.i.shape[0], self.dimension())
 
     def check(self, n, d=None):
         super().check(n, d)

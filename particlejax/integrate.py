@@ -204,8 +204,9 @@ def _violation(scene: Scene, state: State, tol, t0):
     """(max |C|, max |dC/dt|, their tolerances, whether either is exceeded), at the
     start time t0 (which driven constraints read)."""
     jac = linearize(scene.constraints, state.q, state.v, t0)
-    c = jnp.max(jnp.abs(jac.C), initial=0.0)
-    cdot = jnp.max(jnp.abs(jac.Cdot), initial=0.0)
+    zero = jnp.zeros((0,), state.q.dtype)  # blocks of no rows: nothing violated
+    c = jnp.max(jnp.abs(jac.C if jac.m else zero), initial=0.0)
+    cdot = jnp.max(jnp.abs(jac.Cdot if jac.m else zero), initial=0.0)
     tol_c, tol_cdot = (
         _manifold_tolerance(state.q, state.v) if tol is None else (tol, tol)
     )
