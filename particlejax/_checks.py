@@ -150,3 +150,14 @@ def _check_ndim(name, arr, ndim, shape=None):
         want = " or ".join(str(a) for a in allowed)
         what = f"shape {shape}" if shape else f"{want} dimension(s)"
         raise ValueError(f"{name}: expected {what}, got shape {tuple(arr.shape)}")
+
+
+def real_output(name: str, out) -> None:
+    """Refuse a user's function whose output (an array or a `jax.ShapeDtypeStruct`
+    from `jax.eval_shape`) is complex: the dynamics are real."""
+    if jnp.issubdtype(out.dtype, jnp.complexfloating):
+        raise ValueError(
+            f"{name}: returned complex values (dtype {out.dtype}); a particlejax "
+            "function must return real numbers (take jnp.real or jnp.abs of what "
+            "you mean)"
+        )

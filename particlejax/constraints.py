@@ -261,9 +261,11 @@ def _schedule_shape(name, f):
     """The shape f(t) returns, for a drive given as a function of time."""
     t = jax.ShapeDtypeStruct((), jnp.result_type(float))
     try:
-        return jax.eval_shape(f, t).shape
+        out = jax.eval_shape(f, t)
     except Exception as e:  # the user's function: say which argument failed
         raise ValueError(f"{name}: calling it with a time t failed: {e}") from e
+    _checks.real_output(name, out)
+    return out.shape
 
 
 def _is_drive(x) -> bool:
@@ -579,9 +581,11 @@ class OnSurface(LocalConstraint):
             return
         x = jax.ShapeDtypeStruct((d,), jnp.result_type(float))
         t = jax.ShapeDtypeStruct((), jnp.result_type(float))
-        shape = (
+        out = (
             jax.eval_shape(self.phi, t, x) if self.time else jax.eval_shape(self.phi, x)
-        ).shape
+        )
+        _checks.real_output("OnSurface.phi", out)
+        shape = out.shape
         if shape not in ((), (1,)):
             raise ValueError("OnSurface.phi must map a point of shape (d,) to a scalar")
 
@@ -625,6 +629,7 @@ class Implicit(Constraint):
         q = jax.ShapeDtypeStruct((n, d), jnp.result_type(float))
         t = jax.ShapeDtypeStruct((), jnp.result_type(float))
         out = jax.eval_shape(self.fn, t, q) if self.time else jax.eval_shape(self.fn, q)
+        _checks.real_output("Implicit.fn", out)
         if out.ndim > 1:
             raise ValueError(
                 f"Implicit.fn must return shape (m,) (or a scalar), got {out.shape}"

@@ -10,11 +10,14 @@ from __future__ import annotations
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Float
 
 from ._util import finite_mass
+from .constraints import LocalConstraint
 from .dynamics import _acceleration, _solve
 from .multipliers import linearize
+from .multipliers.jacobian import block_rows
 from .scene import Scene
 from .state import State, Trajectory
 
@@ -215,3 +218,118 @@ def _project(scene: Scene, state: State, t, iterations: int) -> State:
     q = jax.lax.fori_loop(0, iterations, newton, state.q)
     v = state.v - correction(q, state.v, lambda jac: jac.Cdot)
     return State(q, v)
+
+
+# ---------------------------------------------------------------------------
+# Which block went non-finite: a user's function (an Implicit residual, an
+# OnSurface phi, a Potential U, a drive) named instead of "the integration blew up".
+
+
+def user_functions(block) -> list[str]:
+    """The user's functions a block evaluates, named as their arguments are
+    (["Implicit.fn"], ["Pin.at"] for a moving pin); [] for a block of arrays."""
+    name = type(block).__name__
+    return [
+        f"{name}.{field}"
+        for field, value in vars(block).items()
+        if callable(value) and not isinstance(value, jax.Array)
+    ]
+
+
+def block_values(scene: Scene, state: State, t):
+    """Every block evaluated at (t, state): for each force its force, shape (n, d);
+    for each constraint block its residuals C, shape (m,), and whether each row's
+    C, dC/dt, second derivative and Jacobian entries are all finite, shape (m,).
+    Traceable: the start-state check runs it in the same program as the manifold
+    check."""
+    q, v = state.q, state.v
+    forces = tuple(f.force(t, q, v, scene.mass) for f in scene.forces)
+    rows = block_rows(scene.constraints, q, v, t)
+    finite = lambda x: jnp.isfinite(x).all(axis=tuple(range(1, x.ndim)))
+    constraints = tuple(
+        (r.C, finite(r.C) & finite(r.Cdot) & finite(r.jdotv) & finite(r.G))
+        for r in rows
+    )
+    return forces, constraints
+
+
+def _kind(x) -> str:
+    x = np.asarray(x)
+    return "NaN" if np.isnan(x).any() else "inf"
+
+
+def describe_nonfinite(scene: Scene, values, t) -> str | None:
+    """The first block whose values (from `block_values`) are not finite, in words
+    (which block, which function of the user's, at which time, which particle or
+    row); None when every block is finite."""
+    forces, constraints = jax.tree.map(np.asarray, values)
+    when = f"t = {float(t):.6g}"
+    for k, (block, F) in enumerate(zip(scene.forces, forces, strict=True)):
+        bad = ~np.isfinite(F).all(axis=-1)
+        if bad.any():
+            p = int(np.argmax(bad))
+            fns = user_functions(block)
+            what = f"{' / '.join(fns)} returned" if fns else "gave"
+            return (
+                f"forces[{k}] ({type(block).__name__}): {what} {_kind(F[p])} at "
+                f"{when}: the force on particle {p} is {F[p]}"
+            )
+    for b, (block, (C, ok)) in enumerate(
+        zip(scene.constraints, constraints, strict=True)
+    ):
+        if ok.all():
+            continue
+        r = int(np.argmin(ok))
+        fns = user_functions(block)
+        what = f"{' / '.join(fns)} returned" if fns else "gave"
+        where = f"row {r}"
+        if isinstance(block, LocalConstraint):
+            e = r // (C.shape[0] // block.particles().shape[0])
+            particles = np.asarray(block.particles())[e].tolist()
+            where = f"element {e} (particle{'s' if len(particles) > 1 else ''} "
+            where += f"{', '.join(map(str, particles))})"
+        value = "" if np.isfinite(C[r]) else f"C = {C[r]}; "
+        kind = _kind(C[r]) if value else "non-finite derivatives"
+        return (
+            f"constraints[{b}] ({type(block).__name__}): {what} {kind} at {when} "
+            f"for {where} ({value}a constraint's residual and its first two "
+            "derivatives must be finite along the motion)"
+        )
+    return None
+
+
+@eqx.filter_jit
+def _jit_block_values(scene, state, t):
+    return block_values(scene, state, t)
+
+
+def nonfinite_block(scene: Scene, state: State, t) -> str | None:
+    """`describe_nonfinite` of the blocks at one concrete state and time."""
+    t = jnp.asarray(t, state.q.dtype)
+    return describe_nonfinite(scene, _jit_block_values(scene, state, t), t)
+
+
+def blame_blowup(scene: Scene, traj: Trajectory, dt: float) -> str:
+    """After a rollout turned non-finite, the block (a user's function) that is
+    already non-finite at the last finite saved state, or a step of dt ahead of it
+    along its velocity (where the next step's stages evaluate), as a sentence; ""
+    when every block is finite there (then the step itself blew up)."""
+    valid = np.asarray(traj.valid)
+    if valid.ndim != 1 or valid.all():
+        return ""
+    k = int(np.argmin(valid)) - 1
+    if k < 0:
+        return ""
+    state, t = traj.state(k), float(traj.t[k])
+    for s in (0.0, 0.5, 1.0):
+        probe = State(state.q + (s * dt) * state.v, state.v)
+        said = nonfinite_block(scene, probe, t + s * dt)
+        if said is not None:
+            where = (
+                "the last finite saved state"
+                if s == 0
+                else f"{s:g} dt along the velocity from the last finite saved state "
+                f"(t = {t:.6g}), where the next step evaluates it"
+            )
+            return f"The blow-up starts in a block: {said}, at {where}. "
+    return ""

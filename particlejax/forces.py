@@ -250,9 +250,9 @@ class Potential(Force):
             return
         q = jax.ShapeDtypeStruct((n, d), jnp.result_type(float))
         t = jax.ShapeDtypeStruct((), jnp.result_type(float))
-        shape = (
-            jax.eval_shape(self.U, t, q) if self.time else jax.eval_shape(self.U, q)
-        ).shape
+        out = jax.eval_shape(self.U, t, q) if self.time else jax.eval_shape(self.U, q)
+        _checks.real_output("Potential.U", out)
+        shape = out.shape
         if shape != ():
             raise ValueError(f"Potential.U must return a scalar, got shape {shape}")
 
@@ -288,11 +288,13 @@ class Tether(Force):
             self.target = as_callable("Tether.target", target)
             t = jax.ShapeDtypeStruct((), jnp.result_type(float))
             try:
-                shape = jax.eval_shape(self.target, t).shape
+                out = jax.eval_shape(self.target, t)
             except Exception as e:
                 raise ValueError(
                     f"Tether.target: calling it with a time t failed: {e}"
                 ) from e
+            _checks.real_output("Tether.target", out)
+            shape = out.shape
         else:
             self.target = _checks.as_float("Tether.target", target, ndim=(1, 2))
             shape = self.target.shape

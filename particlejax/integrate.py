@@ -23,6 +23,12 @@ import numpy as np
 import optimistix as optx
 
 from . import _checks
+from .diagnostics import (
+    blame_blowup,
+    block_values,
+    describe_nonfinite,
+    user_functions,
+)
 from .dynamics import applied_force, trajectory_multipliers, vector_field
 from .multipliers import linearize
 from .scene import Scene
@@ -201,8 +207,9 @@ def _manifold_tolerance(q, v):
 
 @eqx.filter_jit
 def _violation(scene: Scene, state: State, tol, t0):
-    """(max |C|, max |dC/dt|, their tolerances, whether either is exceeded), at the
-    start time t0 (which driven constraints read)."""
+    """(max |C|, max |dC/dt|, their tolerances, whether either is exceeded, every
+    block's values (`diagnostics.block_values`), whether all are finite), at the
+    start time t0 (which driven blocks read): one program for the start checks."""
     jac = linearize(scene.constraints, state.q, state.v, t0)
     zero = jnp.zeros((0,), state.q.dtype)  # blocks of no rows: nothing violated
     c = jnp.max(jnp.abs(jac.C if jac.m else zero), initial=0.0)
@@ -210,20 +217,33 @@ def _violation(scene: Scene, state: State, tol, t0):
     tol_c, tol_cdot = (
         _manifold_tolerance(state.q, state.v) if tol is None else (tol, tol)
     )
-    return c, cdot, tol_c, tol_cdot, (c > tol_c) | (cdot > tol_cdot)
+    values = block_values(scene, state, t0)
+    forces, rows = values
+    finite = jnp.all(
+        jnp.stack(
+            [jnp.all(jnp.isfinite(F)) for F in forces]
+            + [jnp.all(ok) for _, ok in rows]
+            + [jnp.array(True)]
+        )
+    )
+    return c, cdot, tol_c, tol_cdot, (c > tol_c) | (cdot > tol_cdot), values, finite
 
 
 def _check_on_manifold(scene: Scene, state: State, tol, t0=0.0):
-    """Refuse a state off C = 0 or dC/dt = 0 at t0, pointing to pj.project."""
-    if not scene.constraints:
-        return state
+    """Refuse a state off C = 0 or dC/dt = 0 at t0, pointing to pj.project, and a
+    block (a user's function) that is not finite there, naming it."""
+    if not scene.constraints and not any(user_functions(f) for f in scene.forces):
+        return state  # library forces of finite arrays: nothing to evaluate
     t0 = jnp.asarray(t0, state.q.dtype)
-    c, cdot, tol_c, tol_cdot, bad = _violation(scene, state, tol, t0)
+    c, cdot, tol_c, tol_cdot, bad, values, finite = _violation(scene, state, tol, t0)
     hint = (
         "the initial state is off the constraint manifold (|C| or |J v| above "
         "tolerance); call pj.project(scene, state) first, or pass a larger manifold_tol"
     )
     if _checks.concrete(bad):
+        blame = describe_nonfinite(scene, values, t0)
+        if blame is not None:
+            raise ValueError(f"state0: {blame}")
         if bool(bad):
             raise ValueError(
                 f"state0: {hint}: max |C| = {float(c):.3g} (tolerance "
@@ -232,6 +252,14 @@ def _check_on_manifold(scene: Scene, state: State, tol, t0=0.0):
             )
         return state
     _warn_if_geometry_is_traced(scene, state)
+    state = eqx.error_if(
+        state,
+        ~finite,
+        "particlejax.simulate: a force or constraint (a user's function: an "
+        "Implicit fn, an OnSurface phi, a Potential U, a drive) is not finite at "
+        "the start state; call pj.diagnostics.nonfinite_block(scene, state, t0) "
+        "outside jit to see which",
+    )
     return eqx.error_if(state, bad, f"particlejax.simulate: {hint}")
 
 
@@ -615,7 +643,10 @@ def simulate(
     status = traj.status
     if _checks.concrete(status.code):
         if status.code.ndim == 0 and int(status.code) != OK:
-            raise SimulationError(f"{status.describe(dt)}. {_KEEP}")
+            blame = (
+                blame_blowup(plan.scene, traj, dt) if status.code == NONFINITE else ""
+            )
+            raise SimulationError(f"{status.describe(dt)}. {blame}{_KEEP}")
         return traj
     # Inside a trace the time is not known, the outcome is: its own message.
     return eqx.branched_error_if(

@@ -69,3 +69,77 @@ def test_empty_force_blocks_are_no_force():
         pj.acceleration(scene, 0.0, state), pj.acceleration(plain, 0.0, state)
     )
     assert float(pj.energy(scene, state)) == float(pj.energy(plain, state))
+
+
+# --- 7: a user's function that returns NaN or complex values is named ----------
+
+_Q0 = jnp.array([[0.0, 0.0], [1.0, 0.0]])
+_S0 = pj.State(_Q0, jnp.array([[1.0, 0.0], [1.0, 0.0]]))
+
+
+@pytest.mark.parametrize(
+    "blocks, said",
+    [
+        (
+            dict(constraints=[pj.Implicit(lambda q: jnp.sqrt(q[1, 1:] - 1.0))]),
+            r"constraints\[0\] \(Implicit\): Implicit.fn returned NaN at t = 0 for "
+            "row 0",
+        ),
+        (
+            dict(constraints=[pj.OnSurface([1], lambda x: jnp.log(x[1]))]),
+            r"constraints\[0\] \(OnSurface\): OnSurface.phi returned inf at t = 0 "
+            r"for element 0 \(particle 1\)",
+        ),
+        (
+            dict(forces=[pj.Potential(lambda q: jnp.sum(jnp.sqrt(q[:, 1] - 1.0)))]),
+            r"forces\[0\] \(Potential\): Potential.U returned NaN at t = 0: the "
+            "force on particle 0",
+        ),
+        (
+            dict(forces=[pj.Tether([1], lambda t: jnp.array([t, 0.0]) / t, 1.0)]),
+            r"forces\[0\] \(Tether\): Tether.target returned NaN at t = 0: the "
+            "force on particle 1",
+        ),
+    ],
+)
+def test_a_users_function_nonfinite_at_the_start_is_named(blocks, said):
+    scene = pj.Scene(jnp.ones(2), **blocks)
+    with pytest.raises(ValueError, match=f"state0: {said}"):
+        pj.simulate(scene, _S0, 1.0, 0.1)
+
+
+def _cplx(x):
+    return jax.lax.complex(x, jnp.zeros_like(x))
+
+
+@pytest.mark.parametrize(
+    "make, name",
+    [
+        (lambda: pj.Implicit(lambda q: _cplx(q[1, 1:])), "Implicit.fn"),
+        (lambda: pj.OnSurface([1], lambda x: _cplx(x[1])), "OnSurface.phi"),
+        (lambda: pj.Potential(lambda q: _cplx(jnp.sum(q))), "Potential.U"),
+        (lambda: pj.Tether([0], lambda t: _cplx(jnp.array([t, 0.0])), 1.0), "Tether"),
+        (lambda: pj.Pin([0], lambda t: _cplx(jnp.array([t, 0.0]))), "Pin.at"),
+    ],
+)
+def test_a_users_function_returning_complex_is_refused(make, name):
+    with pytest.raises(ValueError, match=f"{name}.*returned complex values"):
+        block = make()
+        kind = "forces" if isinstance(block, pj.Force) else "constraints"
+        pj.simulate(pj.Scene(jnp.ones(2), **{kind: [block]}), _S0, 1.0, 0.1)
+
+
+def test_a_users_function_turning_nan_later_is_named():
+    """U is NaN beyond x = 1.5; particle 1 moves along x at unit speed."""
+    U = lambda q: jnp.sum(jnp.where(q[:, 0] > 1.5, jnp.sqrt(1.5 - q[:, 0]), 0.0))
+    scene = pj.Scene(jnp.ones(2), [pj.Potential(U)])
+    with pytest.raises(
+        pj.SimulationError,
+        match=r"at t = 0.5 .*forces\[0\] \(Potential\): Potential.U returned NaN",
+    ):
+        pj.simulate(scene, _S0, 1.0, 0.1)
+    # A blow-up of the step itself blames no block.
+    stiff = pj.Scene(jnp.ones(2), [pj.Springs([0], [1], 1.0, 1e6)])
+    with pytest.raises(pj.SimulationError) as info:
+        pj.simulate(stiff, pj.State(_Q0 * 1.1), 2.0, 0.1)
+    assert "blow-up starts in a block" not in str(info.value)
