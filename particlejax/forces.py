@@ -56,6 +56,12 @@ class Force(eqx.Module):
         """The dimension d its arrays fix, or None when they fix none."""
         return None
 
+    def work_bytes(self, n: int, d: int, itemsize: int) -> int:
+        """The memory one evaluation of the force holds at once beyond q, v and the
+        result, in bytes (an O(n^2) pass's pair arrays), for n particles in d
+        dimensions of itemsize bytes; what `pj.simulate` checks before compiling."""
+        return 0
+
 
 class Gravity(Force):
     """Uniform gravitational acceleration: F_i = m_i g, U = -sum_i m_i g . q_i.
@@ -199,6 +205,10 @@ class NBodyGravity(Force):
         d2 = jnp.where(other, d2, 1.0)  # the self-pair never divides by zero
         mm = jnp.where(other, self.G * m[:, None] * m[None, :], 0.0)
         return r, d2, mm
+
+    def work_bytes(self, n, d, itemsize):
+        # r (n, n, d), d2, mm and the weights (n, n) each, and the mask (n, n).
+        return n * n * ((d + 3) * itemsize + 1)
 
     def force(self, t, q, v, mass):
         r, d2, mm = self._pairs(q, mass)

@@ -11,6 +11,7 @@ the same call.
 from __future__ import annotations
 
 import math
+import os
 import warnings
 from collections.abc import Callable
 from typing import ClassVar
@@ -145,6 +146,58 @@ def _number(name: str, x, *, positive=True) -> float:
 STEP_RTOL = 1e-6
 
 
+# The memory a rollout may ask for (its time grid, its saved rows, an O(n^2)
+# force's pair arrays), in bytes, before `simulate` refuses it without compiling;
+# None: MEMORY_FRACTION of the device's memory (the host's physical memory on a
+# CPU). A long run belongs in `pj.simulate_to_file`, which holds one chunk at a time.
+MEMORY_LIMIT: float | None = None
+MEMORY_FRACTION = 0.5
+# The most steps one rollout counts (diffrax's step counter is an int32).
+MAX_ROLLOUT_STEPS = 2**31 - 1
+
+
+def memory_limit() -> float:
+    """`MEMORY_LIMIT`, or MEMORY_FRACTION of the default device's memory (its
+    `bytes_limit`, else the host's physical memory), in bytes."""
+    if MEMORY_LIMIT is not None:
+        return float(MEMORY_LIMIT)
+    try:
+        total = float(jax.devices()[0].memory_stats()["bytes_limit"])
+    except Exception:  # a CPU device keeps no statistics: the host's memory
+        total = float(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"))
+    return MEMORY_FRACTION * total
+
+
+def _bytes(x: float) -> str:
+    for unit, size in (("TB", 1e12), ("GB", 1e9), ("MB", 1e6), ("kB", 1e3)):
+        if x >= size:
+            return f"{x / size:.3g} {unit}"
+    return f"{x:.3g} bytes"
+
+
+def _check_work(
+    steps: float, needs: dict[str, float], way_out: str, name: str = "dt"
+) -> None:
+    """Refuse, before any array is made or program compiled, a rollout of more
+    steps than one counts or whose memory (`needs`: what, bytes) exceeds
+    `memory_limit()`, with the figures and `way_out`."""
+    if steps > MAX_ROLLOUT_STEPS:
+        raise ValueError(
+            f"dt: the rollout asks for {steps:.3g} steps, more than one rollout "
+            f"counts ({MAX_ROLLOUT_STEPS}); take a larger dt or a shorter span"
+        )
+    total, limit = sum(needs.values()), memory_limit()
+    if total > limit:
+        parts = ", ".join(f"{what} {_bytes(b)}" for what, b in needs.items() if b)
+        raise ValueError(
+            f"{name}: the rollout asks for {steps:.3g} steps and {_bytes(total)} of "
+            f"memory ({parts}), above the limit of {_bytes(limit)} "
+            f"(particlejax.integrate.MEMORY_LIMIT, default {MEMORY_FRACTION:g} of "
+            f"the device's memory); {way_out}, or raise "
+            "particlejax.integrate.MEMORY_LIMIT"
+        )
+
+
 def time_grid(t0: float, t1: float, dt: float) -> np.ndarray:
     """The times of a fixed-step rollout: N + 1 evenly spaced points from t0 to t1,
     shape (N + 1,), float64, N = (t1 - t0) / dt a whole number.
@@ -155,6 +208,11 @@ def time_grid(t0: float, t1: float, dt: float) -> np.ndarray:
     """
     span = t1 - t0
     ratio = span / dt
+    _check_work(
+        ratio,
+        {"the time grid": 8.0 * (ratio + 1)},
+        "take a larger dt (pj.simulate_to_file holds the grid of the whole run too)",
+    )
     steps = max(round(ratio), 1)
     if abs(span / steps - dt) > STEP_RTOL * dt:
         below = max(math.floor(ratio), 1)
@@ -474,6 +532,34 @@ def _check_solver(solver, controller) -> None:
         )
 
 
+def _check_rows(scene, state0, n_save, steps) -> None:
+    """Refuse, before compiling, saved rows or a force's pair arrays that do not
+    fit in memory (`_check_work`)."""
+    n, d = state0.q.shape
+    size = jnp.dtype(state0.q.dtype).itemsize
+    pairs = max((f.work_bytes(n, d, size) for f in scene.forces), default=0)
+    if pairs > memory_limit():
+        name, way_out = "scene", "split the particles among several scenes"
+    else:
+        name, way_out = (
+            "dt",
+            (
+                "save fewer rows (save_every=k), write them to disk a chunk at a time "
+                "(pj.simulate_to_file), or take a larger dt"
+            ),
+        )
+    rows = float(n_save) * (2 * n * d + 1) * size
+    _check_work(
+        steps,
+        {
+            f"{float(n_save):.4g} saved rows": rows,
+            "an O(n^2) force's pair arrays": float(pairs),
+        },
+        way_out,
+        name,
+    )
+
+
 def _plan(
     scene,
     state0,
@@ -538,6 +624,7 @@ def _plan(
         max_steps = 100_000 if max_steps is None else max_steps
         n_save = 1 + math.ceil((t1 - t0) / (dt * save_every) - 1e-9)
         times = (time(t0), time(t1), time(dt))
+    _check_rows(scene, state0, n_save, max_steps)
     solver = _with_tolerances(solver, controller, state0.q.dtype)
     return _Plan(
         scene, state0, times, solver, controller, int(save_every), n_save, max_steps

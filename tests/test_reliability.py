@@ -2,6 +2,7 @@
 complex values, bounds on the work asked for, gradients through a failed rollout,
 and what a long-lived process compiles and caches."""
 
+import diffrax
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -143,3 +144,41 @@ def test_a_users_function_turning_nan_later_is_named():
     with pytest.raises(pj.SimulationError) as info:
         pj.simulate(stiff, pj.State(_Q0 * 1.1), 2.0, 0.1)
     assert "blow-up starts in a block" not in str(info.value)
+
+
+# --- 8: the work asked for is bounded before anything compiles --------------------
+
+
+def test_a_rollout_of_too_many_steps_is_refused():
+    scene, state = _falling()
+    for dt in (1e-300, 1e-10):
+        with pytest.raises(ValueError, match=r"dt: the rollout asks for 1e\+\d+ steps"):
+            pj.simulate(scene, state, 1.0, dt)
+    adaptive = dict(
+        solver=diffrax.Tsit5(),
+        stepsize_controller=diffrax.PIDController(rtol=1e-6, atol=1e-6),
+    )
+    with pytest.raises(ValueError, match="saved rows .*save_every"):
+        pj.simulate(scene, state, 1.0, 1e-300, **adaptive)
+
+
+def test_saved_rows_beyond_the_memory_limit_are_refused(monkeypatch):
+    """The limit is particlejax.integrate.MEMORY_LIMIT: 2 particles in 2D, float64,
+    1001 rows of 2 n d + 1 = 9 numbers: 72 kB."""
+    scene, state = _falling()
+    monkeypatch.setattr(pj.integrate, "MEMORY_LIMIT", 50e3)
+    with pytest.raises(ValueError, match=r"72.1 kB.*1001 saved rows.*save_every=k"):
+        pj.simulate(scene, state, 1.0, 1e-3)
+    assert pj.integrate.memory_limit() == 50e3
+    monkeypatch.setattr(pj.integrate, "MEMORY_LIMIT", None)
+    assert 0 < pj.integrate.memory_limit() < 2**60
+
+
+def test_an_nbody_pass_beyond_the_memory_limit_is_refused(monkeypatch):
+    """30,000 bodies: the pair arrays alone are n^2 ((d + 3) 8 + 1) bytes = 37 GB."""
+    monkeypatch.setattr(pj.integrate, "MEMORY_LIMIT", 16e9)
+    n = 30_000
+    scene = pj.Scene(jnp.ones(n), [pj.NBodyGravity()])
+    q = jnp.asarray(np.random.default_rng(0).normal(size=(n, 2)))
+    with pytest.raises(ValueError, match=r"scene: .*pair arrays 36.\d GB.*split"):
+        pj.simulate(scene, pj.State(q), 0.01, 1e-3)
