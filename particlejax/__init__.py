@@ -35,6 +35,7 @@ _EXPORTS = {
     "kinetic_energy": "diagnostics",
     "potential_energy": "diagnostics",
     "project": "diagnostics",
+    "trajectory_loss": "diagnostics",
     "violation": "diagnostics",
     "acceleration": "dynamics",
     "applied_force": "dynamics",
@@ -124,6 +125,7 @@ if TYPE_CHECKING:  # the same names, for type checkers and editors
         kinetic_energy,
         potential_energy,
         project,
+        trajectory_loss,
         violation,
     )
     from .dynamics import (

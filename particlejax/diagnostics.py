@@ -333,3 +333,40 @@ def blame_blowup(scene: Scene, traj: Trajectory, dt: float) -> str:
             )
             return f"The blow-up starts in a block: {said}, at {where}. "
     return ""
+
+
+# ---------------------------------------------------------------------------
+# A loss through a rollout that may fail.
+
+
+def trajectory_loss(traj: Trajectory, observed) -> Float[Array, ""]:
+    """Mean squared position error over the rows a rollout computed before any
+    failure: mean |q[r] - observed[r]|^2 over the rows r before the first that is
+    not `valid` (and over observed entries that are not NaN, which mark missing
+    data); shape ().
+
+    traj: from `pj.simulate(..., throw=False)`, q of shape (T, n, d).
+    observed: a `Trajectory` (its positions are used) or positions, shape (T, n, d).
+
+    The pattern for fitting with throw=False: where the rollout blew up its later
+    rows are inf, so a plain mean is inf and its gradient is zero (no row that
+    still depends on the parameters is left finite); this loss keeps the rows
+    before the failure, so its value is finite and its gradient is theirs. It is
+    NaN only when not one row is usable. Whether the rollout completed is
+    `traj.status.ok`: a fit should not take a failed rollout's loss as converged.
+    """
+    obs = observed.q if isinstance(observed, Trajectory) else jnp.asarray(observed)
+    if obs.shape != traj.q.shape:
+        raise ValueError(
+            f"observed: positions of shape {tuple(obs.shape)} must match the "
+            f"trajectory's {tuple(traj.q.shape)}"
+        )
+    # Rows up to the first bad one (a row after a failure is never kept).
+    before = jnp.cumprod(traj.valid.astype(jnp.int32), axis=-1).astype(bool)
+    mask = before[..., None, None] & jnp.isfinite(obs)
+    # The double where: masked entries (inf rows, NaN observations) get a zero
+    # cotangent, not a NaN one.
+    diff = jnp.where(mask, traj.q - jnp.where(mask, obs, 0.0), 0.0)
+    count = jnp.sum(mask).astype(diff.dtype)
+    value = jnp.sum(diff * diff) / jnp.maximum(count, 1.0)
+    return jnp.where(count > 0, value, jnp.nan)

@@ -633,7 +633,8 @@ def fit(
 
 def _stopped(history, value, gnorm, g0, rtol, gtol) -> str:
     """Why the fit stops at this step: "gtol", "rtol", or "steps" (it goes on)."""
-    if not history or not (np.isfinite(value) and np.isfinite(gnorm)):
+    # A loss of inf is a blown-up rollout: never a point to compare against.
+    if not history or not np.isfinite([value, gnorm, history[-1]]).all():
         return "steps"
     if gnorm <= gtol * g0:
         return "gtol"

@@ -182,3 +182,50 @@ def test_an_nbody_pass_beyond_the_memory_limit_is_refused(monkeypatch):
     q = jnp.asarray(np.random.default_rng(0).normal(size=(n, 2)))
     with pytest.raises(ValueError, match=r"scene: .*pair arrays 36.\d GB.*split"):
         pj.simulate(scene, pj.State(q), 0.01, 1e-3)
+
+
+# --- 9: no silent zero gradient through a failed rollout --------------------------
+
+
+def _stiff_loss(ks, loss):
+    """A spring of ks = 1e9 between two unit masses: RK4 at dt = 1e-2 blows up."""
+    scene = pj.Scene(jnp.ones(2), [pj.Springs([0], [1], 1.0, ks)])
+    state = pj.State(jnp.array([[0.0, 0.0], [1.001, 0.0]]))
+    traj = pj.simulate(scene, state, 0.2, 1e-2, throw=False)
+    return loss(traj, jnp.zeros_like(traj.q).at[:, 1, 0].set(1.0))
+
+
+def test_the_loss_helper_gives_the_gradient_of_the_rows_before_a_failure():
+    ks = jnp.asarray(1e9)
+    plain = lambda traj, obs: jnp.mean((traj.q - obs) ** 2)
+    assert not np.isfinite(float(_stiff_loss(ks, plain)))  # inf rows: inf
+    value, grad = jax.value_and_grad(_stiff_loss)(ks, pj.trajectory_loss)
+    assert np.isfinite(float(value)) and np.isfinite(float(grad))
+    # Against central differences (a nudge that keeps the same rows valid).
+    h = 1e9 * 1e-6
+    up = _stiff_loss(ks + h, pj.trajectory_loss)
+    down = _stiff_loss(ks - h, pj.trajectory_loss)
+    fd = (float(up) - float(down)) / (2 * h)
+    assert float(grad) != 0.0
+    np.testing.assert_allclose(float(grad), fd, rtol=1e-4)
+
+
+def test_the_loss_helper_masks_after_the_first_bad_row_and_missing_data():
+    q = jnp.ones((4, 1, 2)).at[2].set(jnp.inf)  # row 3 finite again: not kept
+    traj = pj.Trajectory(jnp.arange(4.0), q, jnp.zeros_like(q))
+    obs = jnp.zeros_like(q).at[1, 0, 0].set(jnp.nan)
+    assert float(pj.trajectory_loss(traj, obs)) == 1.0  # 3 entries of rows 0, 1
+    none = pj.Trajectory(jnp.arange(4.0), q.at[0].set(jnp.nan), jnp.zeros_like(q))
+    assert np.isnan(float(pj.trajectory_loss(none, obs)))
+    with pytest.raises(ValueError, match="observed: positions of shape"):
+        pj.trajectory_loss(traj, obs[:2])
+
+
+def test_fit_never_converges_on_a_comparison_with_a_blown_up_loss():
+    """pj.fit's stopping rule: a previous loss of inf (a blown-up rollout) and a
+    finite one now are not "within rtol" (|inf - x| <= rtol inf held)."""
+    from particlejax.fit import _stopped
+
+    assert _stopped([np.inf], 1.0, 0.5, 1.0, 1e-6, 1e-8) == "steps"
+    assert _stopped([1.0], np.inf, 0.0, 1.0, 1e-6, 1e-8) == "steps"
+    assert _stopped([1.0], 1.0, 0.5, 1.0, 1e-6, 1e-8) == "rtol"
