@@ -21,6 +21,7 @@ __version__ = "0.1.0"
 
 # Each public name and the module that defines it.
 _EXPORTS = {
+    "clear_caches": "caches",
     "Constraint": "constraints",
     "Implicit": "constraints",
     "LocalConstraint": "constraints",
@@ -108,6 +109,7 @@ sys.modules[__name__].__class__ = _Package
 
 if TYPE_CHECKING:  # the same names, for type checkers and editors
     from . import plot, scenes
+    from .caches import clear_caches
     from .constraints import (
         Constraint,
         Implicit,

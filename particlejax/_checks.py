@@ -90,8 +90,27 @@ def _concrete_array(x, dtype):
     multiplier system's structure."""
     if isinstance(x, jax.core.Tracer):
         return jnp.asarray(x, dtype=dtype)
+    if isinstance(x, jax.Array) and x.dtype == dtype:
+        return x
+    return to_device(np.asarray(x).astype(dtype, copy=False))
+
+
+def to_device(a: np.ndarray):
+    """A NumPy array as a concrete jax array, even inside a trace: transferred, not
+    computed (an eager jnp op, jnp.asarray included, compiles a small program once
+    per new shape, which a scene of every new size would pay again)."""
     with jax.ensure_compile_time_eval():
-        return jnp.asarray(x, dtype=dtype)
+        return jax.device_put(a)
+
+
+def columns(*arrays):
+    """The 1-D arrays side by side, shape (E, len(arrays)); in NumPy when they are
+    concrete (eager jnp ops compile once per new shape, a cost a scene of a new
+    size would pay at every call that reads its particles)."""
+    a = [values(x) for x in arrays]
+    if all(x is not None for x in a):
+        return to_device(np.stack(a, axis=1))
+    return jnp.stack(arrays, axis=1)
 
 
 def check_range(name: str, index, n: int) -> None:
@@ -126,6 +145,9 @@ def check_nonnegative(name: str, x) -> None:
 def broadcast(name: str, x, shape: tuple[int, ...], what: str):
     """Broadcast a per-element parameter to `shape`, or say which shapes would do."""
     try:
+        a = values(x)
+        if a is not None:  # in NumPy: an eager jnp op compiles once per shape
+            return to_device(np.ascontiguousarray(np.broadcast_to(a, shape)))
         return jnp.broadcast_to(x, shape)
     except ValueError:
         raise ValueError(

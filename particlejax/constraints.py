@@ -305,7 +305,9 @@ class Pin(LocalConstraint):
             return
         at = _checks.as_float("Pin.at", at, ndim=(1, 2))
         if at.ndim == 1:
-            at = jnp.broadcast_to(at, (self.i.shape[0], at.shape[0]))
+            at = _checks.broadcast(
+                "Pin.at", at, (self.i.shape[0], at.shape[0]), "the pins"
+            )
         if at.shape[0] != self.i.shape[0]:
             raise ValueError(
                 f"Pin.at: shape {tuple(at.shape)} does not match Pin.i's "
@@ -327,7 +329,7 @@ class Pin(LocalConstraint):
         return self.at.shape[-1]
 
     def particles(self):
-        return self.i[:, None]
+        return _checks.columns(self.i)
 
     def params(self):
         return None if self.depends_on_time else self.at
@@ -412,7 +414,7 @@ class Rod(LocalConstraint):
         return 1
 
     def particles(self):
-        return jnp.stack([self.i, self.j], axis=1)
+        return _checks.columns(self.i, self.j)
 
     def params(self):
         return None if self.depends_on_time else self.length
@@ -431,7 +433,8 @@ class Rod(LocalConstraint):
     def check(self, n, d=None):
         _checks.check_range("Rod.i", self.i, n)
         _checks.check_range("Rod.j", self.j, n)
-        same = _checks.values(self.i == self.j)
+        i, j = _checks.values(self.i), _checks.values(self.j)
+        same = None if i is None or j is None else i == j
         if same is not None and same.any():
             k = int(np.argmax(same))
             raise ValueError(f"Rod: rod {k} joins particle {int(self.i[k])} to itself")
@@ -472,7 +475,9 @@ class OnCircle(LocalConstraint):
         else:
             center = _checks.as_float("OnCircle.center", center, ndim=(1, 2))
             if center.ndim == 1:
-                center = jnp.broadcast_to(center, (b, center.shape[0]))
+                center = _checks.broadcast(
+                    "OnCircle.center", center, (b, center.shape[0]), "the beads"
+                )
             if center.shape[0] != b:
                 raise ValueError(
                     f"OnCircle.center: shape {tuple(center.shape)} does not match "
@@ -497,7 +502,7 @@ class OnCircle(LocalConstraint):
         return 1
 
     def particles(self):
-        return self.i[:, None]
+        return _checks.columns(self.i)
 
     def params(self):
         return None if self.depends_on_time else (self.center, self.radius)
@@ -566,7 +571,7 @@ class OnSurface(LocalConstraint):
         return 1
 
     def particles(self):
-        return self.i[:, None]
+        return _checks.columns(self.i)
 
     def params_at(self, t):
         return jnp.broadcast_to(t, self.i.shape) if self.time else None

@@ -168,7 +168,8 @@ class Springs(Force):
     def check(self, n, d=None):
         _checks.check_range("Springs.i", self.i, n)
         _checks.check_range("Springs.j", self.j, n)
-        same = _checks.values(self.i == self.j)
+        i, j = _checks.values(self.i), _checks.values(self.j)
+        same = None if i is None or j is None else i == j
         if same is not None and same.any():
             k = int(np.argmax(same))
             raise ValueError(

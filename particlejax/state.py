@@ -7,7 +7,15 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float, Int
 
-from ._checks import as_float
+from ._checks import as_float, concrete, to_device
+
+
+def _zeros_like(q):
+    # Made in NumPy when q is concrete: an eager jnp.zeros_like compiles once per
+    # new shape.
+    if concrete(q):
+        return to_device(np.zeros(q.shape, q.dtype))
+    return jnp.zeros_like(q)
 
 
 class State(eqx.Module):
@@ -28,7 +36,7 @@ class State(eqx.Module):
         shape = "(n, d) with d = 2 or 3 (or (b, n, d) for a batch)"
         q = as_float("q", q, ndim=(2, 3), finite=False, shape=shape)
         v = (
-            jnp.zeros_like(q)
+            _zeros_like(q)
             if v is None
             else as_float("v", v, ndim=(2, 3), finite=False, shape=shape)
         )

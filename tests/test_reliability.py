@@ -229,3 +229,46 @@ def test_fit_never_converges_on_a_comparison_with_a_blown_up_loss():
     assert _stopped([np.inf], 1.0, 0.5, 1.0, 1e-6, 1e-8) == "steps"
     assert _stopped([1.0], np.inf, 0.0, 1.0, 1e-6, 1e-8) == "steps"
     assert _stopped([1.0], 1.0, 0.5, 1.0, 1e-6, 1e-8) == "rtol"
+
+
+# --- 10: what a scene of a new shape compiles, and clearing it -------------------
+
+
+def _compilations(fn):
+    """(fn(), the number of XLA compilations it ran)."""
+    count = []
+
+    def listener(event, duration, **kwargs):
+        if event == "/jax/core/compile/backend_compile_duration":
+            count.append(event)
+
+    jax.monitoring.register_event_duration_secs_listener(listener)
+    try:
+        out = fn()
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listener)
+    return out, len(count)
+
+
+def _rope(n):
+    """n particles in a row, the first pinned, rods between neighbours; NumPy in."""
+    q = np.stack([np.arange(n, dtype=float), np.zeros(n)], axis=1)
+    scene = pj.Scene(
+        np.ones(n),
+        [pj.Gravity(np.array([0.0, -G]))],
+        [pj.Pin([0], q[:1]), pj.Rod(np.arange(n - 1), np.arange(1, n), 1.0)],
+    )
+    return scene, pj.State(q)
+
+
+def test_a_scene_of_a_new_shape_compiles_its_check_and_its_rollout_only():
+    from particlejax import integrate
+    from particlejax.multipliers import structure
+
+    pj.simulate(*_rope(3), 0.02, 1e-2)  # the first scene: a process's first calls
+    (scene, state), built = _compilations(lambda: _rope(4))
+    _, ran = _compilations(lambda: pj.simulate(scene, state, 0.02, 1e-2))
+    assert (built, ran) == (0, 2)  # the start-state check and the rollout
+    assert integrate._rollout._cached._cache_size() >= 2 and structure._cache
+    pj.clear_caches()
+    assert integrate._rollout._cached._cache_size() == 0 and not structure._cache
