@@ -266,8 +266,8 @@ def _manifold_tolerance(q, v):
 @eqx.filter_jit
 def _violation(scene: Scene, state: State, tol, t0):
     """(max |C|, max |dC/dt|, their tolerances, whether either is exceeded, every
-    block's values (`diagnostics.block_values`), whether all are finite), at the
-    start time t0 (which driven blocks read): one program for the start checks."""
+    block's values (`diagnostics.block_values`)), at the start time t0 (which
+    driven blocks read): one program for the start checks."""
     jac = linearize(scene.constraints, state.q, state.v, t0)
     zero = jnp.zeros((0,), state.q.dtype)  # blocks of no rows: nothing violated
     c = jnp.max(jnp.abs(jac.C if jac.m else zero), initial=0.0)
@@ -276,15 +276,7 @@ def _violation(scene: Scene, state: State, tol, t0):
         _manifold_tolerance(state.q, state.v) if tol is None else (tol, tol)
     )
     values = block_values(scene, state, t0)
-    forces, rows = values
-    finite = jnp.all(
-        jnp.stack(
-            [jnp.all(jnp.isfinite(F)) for F in forces]
-            + [jnp.all(ok) for _, ok in rows]
-            + [jnp.array(True)]
-        )
-    )
-    return c, cdot, tol_c, tol_cdot, (c > tol_c) | (cdot > tol_cdot), values, finite
+    return c, cdot, tol_c, tol_cdot, (c > tol_c) | (cdot > tol_cdot), values
 
 
 def _check_on_manifold(scene: Scene, state: State, tol, t0=0.0):
@@ -293,7 +285,7 @@ def _check_on_manifold(scene: Scene, state: State, tol, t0=0.0):
     if not scene.constraints and not any(user_functions(f) for f in scene.forces):
         return state  # library forces of finite arrays: nothing to evaluate
     t0 = jnp.asarray(t0, state.q.dtype)
-    c, cdot, tol_c, tol_cdot, bad, values, finite = _violation(scene, state, tol, t0)
+    c, cdot, tol_c, tol_cdot, bad, values = _violation(scene, state, tol, t0)
     hint = (
         "the initial state is off the constraint manifold (|C| or |J v| above "
         "tolerance); call pj.project(scene, state) first, or pass a larger manifold_tol"
@@ -310,14 +302,8 @@ def _check_on_manifold(scene: Scene, state: State, tol, t0=0.0):
             )
         return state
     _warn_if_geometry_is_traced(scene, state)
-    state = eqx.error_if(
-        state,
-        ~finite,
-        "particlejax.simulate: a force or constraint (a user's function: an "
-        "Implicit fn, an OnSurface phi, a Potential U, a drive) is not finite at "
-        "the start state; call pj.diagnostics.nonfinite_block(scene, state, t0) "
-        "outside jit to see which",
-    )
+    # Traced (under jit or grad, a fit): a non-finite block is left to the rollout,
+    # whose status says NONFINITE (a fit's loss is then inf, not a crash).
     return eqx.error_if(state, bad, f"particlejax.simulate: {hint}")
 
 
