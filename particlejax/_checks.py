@@ -91,7 +91,8 @@ def _concrete_array(x, dtype):
     if isinstance(x, jax.core.Tracer):
         return jnp.asarray(x, dtype=dtype)
     if isinstance(x, jax.Array) and x.dtype == dtype:
-        return x
+        with jax.ensure_compile_time_eval():  # as it is (a weak type made strong)
+            return jnp.asarray(x, dtype=dtype)
     return to_device(np.asarray(x).astype(dtype, copy=False))
 
 
