@@ -291,7 +291,9 @@ def _check_on_manifold(scene: Scene, state: State, tol, t0=0.0):
         "tolerance); call pj.project(scene, state) first, or pass a larger manifold_tol"
     )
     if _checks.concrete(bad):
-        blame = describe_nonfinite(scene, values, t0)
+        # A traced force (under jax.grad of its parameter) is the rollout's to see.
+        known = all(_checks.concrete(x) for x in jax.tree.leaves(values))
+        blame = describe_nonfinite(scene, values, t0) if known else None
         if blame is not None:
             raise ValueError(f"state0: {blame}")
         if bool(bad):
