@@ -21,6 +21,7 @@ __version__ = "0.1.0"
 
 # Each public name and the module that defines it.
 _EXPORTS = {
+    "clear_caches": "caches",
     "Constraint": "constraints",
     "Implicit": "constraints",
     "LocalConstraint": "constraints",
@@ -35,6 +36,7 @@ _EXPORTS = {
     "kinetic_energy": "diagnostics",
     "potential_energy": "diagnostics",
     "project": "diagnostics",
+    "trajectory_loss": "diagnostics",
     "violation": "diagnostics",
     "acceleration": "dynamics",
     "applied_force": "dynamics",
@@ -108,6 +110,7 @@ sys.modules[__name__].__class__ = _Package
 
 if TYPE_CHECKING:  # the same names, for type checkers and editors
     from . import plot, scenes
+    from .caches import clear_caches
     from .constraints import (
         Constraint,
         Implicit,
@@ -125,6 +128,7 @@ if TYPE_CHECKING:  # the same names, for type checkers and editors
         kinetic_energy,
         potential_energy,
         project,
+        trajectory_loss,
         violation,
     )
     from .dynamics import (

@@ -261,9 +261,11 @@ def _schedule_shape(name, f):
     """The shape f(t) returns, for a drive given as a function of time."""
     t = jax.ShapeDtypeStruct((), jnp.result_type(float))
     try:
-        return jax.eval_shape(f, t).shape
+        out = jax.eval_shape(f, t)
     except Exception as e:  # the user's function: say which argument failed
         raise ValueError(f"{name}: calling it with a time t failed: {e}") from e
+    _checks.real_output(name, out)
+    return out.shape
 
 
 def _is_drive(x) -> bool:
@@ -303,7 +305,9 @@ class Pin(LocalConstraint):
             return
         at = _checks.as_float("Pin.at", at, ndim=(1, 2))
         if at.ndim == 1:
-            at = jnp.broadcast_to(at, (self.i.shape[0], at.shape[0]))
+            at = _checks.broadcast(
+                "Pin.at", at, (self.i.shape[0], at.shape[0]), "the pins"
+            )
         if at.shape[0] != self.i.shape[0]:
             raise ValueError(
                 f"Pin.at: shape {tuple(at.shape)} does not match Pin.i's "
@@ -325,7 +329,7 @@ class Pin(LocalConstraint):
         return self.at.shape[-1]
 
     def particles(self):
-        return self.i[:, None]
+        return _checks.columns(self.i)
 
     def params(self):
         return None if self.depends_on_time else self.at
@@ -340,7 +344,7 @@ class Pin(LocalConstraint):
         return x[0] - at
 
     def reaction(self, lam):
-        return lam.reshape(self.i.shape[0], -1)
+        return lam.reshape(self.i.shape[0], self.dimension())
 
     def check(self, n, d=None):
         super().check(n, d)
@@ -410,7 +414,7 @@ class Rod(LocalConstraint):
         return 1
 
     def particles(self):
-        return jnp.stack([self.i, self.j], axis=1)
+        return _checks.columns(self.i, self.j)
 
     def params(self):
         return None if self.depends_on_time else self.length
@@ -429,7 +433,8 @@ class Rod(LocalConstraint):
     def check(self, n, d=None):
         _checks.check_range("Rod.i", self.i, n)
         _checks.check_range("Rod.j", self.j, n)
-        same = _checks.values(self.i == self.j)
+        i, j = _checks.values(self.i), _checks.values(self.j)
+        same = None if i is None or j is None else i == j
         if same is not None and same.any():
             k = int(np.argmax(same))
             raise ValueError(f"Rod: rod {k} joins particle {int(self.i[k])} to itself")
@@ -470,7 +475,9 @@ class OnCircle(LocalConstraint):
         else:
             center = _checks.as_float("OnCircle.center", center, ndim=(1, 2))
             if center.ndim == 1:
-                center = jnp.broadcast_to(center, (b, center.shape[0]))
+                center = _checks.broadcast(
+                    "OnCircle.center", center, (b, center.shape[0]), "the beads"
+                )
             if center.shape[0] != b:
                 raise ValueError(
                     f"OnCircle.center: shape {tuple(center.shape)} does not match "
@@ -495,7 +502,7 @@ class OnCircle(LocalConstraint):
         return 1
 
     def particles(self):
-        return self.i[:, None]
+        return _checks.columns(self.i)
 
     def params(self):
         return None if self.depends_on_time else (self.center, self.radius)
@@ -564,7 +571,7 @@ class OnSurface(LocalConstraint):
         return 1
 
     def particles(self):
-        return self.i[:, None]
+        return _checks.columns(self.i)
 
     def params_at(self, t):
         return jnp.broadcast_to(t, self.i.shape) if self.time else None
@@ -579,9 +586,11 @@ class OnSurface(LocalConstraint):
             return
         x = jax.ShapeDtypeStruct((d,), jnp.result_type(float))
         t = jax.ShapeDtypeStruct((), jnp.result_type(float))
-        shape = (
+        out = (
             jax.eval_shape(self.phi, t, x) if self.time else jax.eval_shape(self.phi, x)
-        ).shape
+        )
+        _checks.real_output("OnSurface.phi", out)
+        shape = out.shape
         if shape not in ((), (1,)):
             raise ValueError("OnSurface.phi must map a point of shape (d,) to a scalar")
 
@@ -625,6 +634,7 @@ class Implicit(Constraint):
         q = jax.ShapeDtypeStruct((n, d), jnp.result_type(float))
         t = jax.ShapeDtypeStruct((), jnp.result_type(float))
         out = jax.eval_shape(self.fn, t, q) if self.time else jax.eval_shape(self.fn, q)
+        _checks.real_output("Implicit.fn", out)
         if out.ndim > 1:
             raise ValueError(
                 f"Implicit.fn must return shape (m,) (or a scalar), got {out.shape}"

@@ -56,6 +56,12 @@ class Force(eqx.Module):
         """The dimension d its arrays fix, or None when they fix none."""
         return None
 
+    def work_bytes(self, n: int, d: int, itemsize: int) -> int:
+        """The memory one evaluation of the force holds at once beyond q, v and the
+        result, in bytes (an O(n^2) pass's pair arrays), for n particles in d
+        dimensions of itemsize bytes; what `pj.simulate` checks before compiling."""
+        return 0
+
 
 class Gravity(Force):
     """Uniform gravitational acceleration: F_i = m_i g, U = -sum_i m_i g . q_i.
@@ -162,7 +168,8 @@ class Springs(Force):
     def check(self, n, d=None):
         _checks.check_range("Springs.i", self.i, n)
         _checks.check_range("Springs.j", self.j, n)
-        same = _checks.values(self.i == self.j)
+        i, j = _checks.values(self.i), _checks.values(self.j)
+        same = None if i is None or j is None else i == j
         if same is not None and same.any():
             k = int(np.argmax(same))
             raise ValueError(
@@ -199,6 +206,10 @@ class NBodyGravity(Force):
         d2 = jnp.where(other, d2, 1.0)  # the self-pair never divides by zero
         mm = jnp.where(other, self.G * m[:, None] * m[None, :], 0.0)
         return r, d2, mm
+
+    def work_bytes(self, n, d, itemsize):
+        # r (n, n, d), d2, mm and the weights (n, n) each, and the mask (n, n).
+        return n * n * ((d + 3) * itemsize + 1)
 
     def force(self, t, q, v, mass):
         r, d2, mm = self._pairs(q, mass)
@@ -250,9 +261,9 @@ class Potential(Force):
             return
         q = jax.ShapeDtypeStruct((n, d), jnp.result_type(float))
         t = jax.ShapeDtypeStruct((), jnp.result_type(float))
-        shape = (
-            jax.eval_shape(self.U, t, q) if self.time else jax.eval_shape(self.U, q)
-        ).shape
+        out = jax.eval_shape(self.U, t, q) if self.time else jax.eval_shape(self.U, q)
+        _checks.real_output("Potential.U", out)
+        shape = out.shape
         if shape != ():
             raise ValueError(f"Potential.U must return a scalar, got shape {shape}")
 
@@ -288,11 +299,13 @@ class Tether(Force):
             self.target = as_callable("Tether.target", target)
             t = jax.ShapeDtypeStruct((), jnp.result_type(float))
             try:
-                shape = jax.eval_shape(self.target, t).shape
+                out = jax.eval_shape(self.target, t)
             except Exception as e:
                 raise ValueError(
                     f"Tether.target: calling it with a time t failed: {e}"
                 ) from e
+            _checks.real_output("Tether.target", out)
+            shape = out.shape
         else:
             self.target = _checks.as_float("Tether.target", target, ndim=(1, 2))
             shape = self.target.shape

@@ -11,6 +11,7 @@ the same call.
 from __future__ import annotations
 
 import math
+import os
 import warnings
 from collections.abc import Callable
 from typing import ClassVar
@@ -23,6 +24,12 @@ import numpy as np
 import optimistix as optx
 
 from . import _checks
+from .diagnostics import (
+    blame_blowup,
+    block_values,
+    describe_nonfinite,
+    user_functions,
+)
 from .dynamics import applied_force, trajectory_multipliers, vector_field
 from .multipliers import linearize
 from .scene import Scene
@@ -139,6 +146,58 @@ def _number(name: str, x, *, positive=True) -> float:
 STEP_RTOL = 1e-6
 
 
+# The memory a rollout may ask for (its time grid, its saved rows, an O(n^2)
+# force's pair arrays), in bytes, before `simulate` refuses it without compiling;
+# None: MEMORY_FRACTION of the device's memory (the host's physical memory on a
+# CPU). A long run belongs in `pj.simulate_to_file`, which holds one chunk at a time.
+MEMORY_LIMIT: float | None = None
+MEMORY_FRACTION = 0.5
+# The most steps one rollout counts (diffrax's step counter is an int32).
+MAX_ROLLOUT_STEPS = 2**31 - 1
+
+
+def memory_limit() -> float:
+    """`MEMORY_LIMIT`, or MEMORY_FRACTION of the default device's memory (its
+    `bytes_limit`, else the host's physical memory), in bytes."""
+    if MEMORY_LIMIT is not None:
+        return float(MEMORY_LIMIT)
+    try:
+        total = float(jax.devices()[0].memory_stats()["bytes_limit"])
+    except Exception:  # a CPU device keeps no statistics: the host's memory
+        total = float(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"))
+    return MEMORY_FRACTION * total
+
+
+def _bytes(x: float) -> str:
+    for unit, size in (("TB", 1e12), ("GB", 1e9), ("MB", 1e6), ("kB", 1e3)):
+        if x >= size:
+            return f"{x / size:.3g} {unit}"
+    return f"{x:.3g} bytes"
+
+
+def _check_work(
+    steps: float, needs: dict[str, float], way_out: str, name: str = "dt"
+) -> None:
+    """Refuse, before any array is made or program compiled, a rollout of more
+    steps than one counts or whose memory (`needs`: what, bytes) exceeds
+    `memory_limit()`, with the figures and `way_out`."""
+    if steps > MAX_ROLLOUT_STEPS:
+        raise ValueError(
+            f"dt: the rollout asks for {steps:.3g} steps, more than one rollout "
+            f"counts ({MAX_ROLLOUT_STEPS}); take a larger dt or a shorter span"
+        )
+    total, limit = sum(needs.values()), memory_limit()
+    if total > limit:
+        parts = ", ".join(f"{what} {_bytes(b)}" for what, b in needs.items() if b)
+        raise ValueError(
+            f"{name}: the rollout asks for {steps:.3g} steps and {_bytes(total)} of "
+            f"memory ({parts}), above the limit of {_bytes(limit)} "
+            f"(particlejax.integrate.MEMORY_LIMIT, default {MEMORY_FRACTION:g} of "
+            f"the device's memory); {way_out}, or raise "
+            "particlejax.integrate.MEMORY_LIMIT"
+        )
+
+
 def time_grid(t0: float, t1: float, dt: float) -> np.ndarray:
     """The times of a fixed-step rollout: N + 1 evenly spaced points from t0 to t1,
     shape (N + 1,), float64, N = (t1 - t0) / dt a whole number.
@@ -149,6 +208,11 @@ def time_grid(t0: float, t1: float, dt: float) -> np.ndarray:
     """
     span = t1 - t0
     ratio = span / dt
+    _check_work(
+        ratio,
+        {"the time grid": 8.0 * (ratio + 1)},
+        "take a larger dt (pj.simulate_to_file holds the grid of the whole run too)",
+    )
     steps = max(round(ratio), 1)
     if abs(span / steps - dt) > STEP_RTOL * dt:
         below = max(math.floor(ratio), 1)
@@ -201,28 +265,37 @@ def _manifold_tolerance(q, v):
 
 @eqx.filter_jit
 def _violation(scene: Scene, state: State, tol, t0):
-    """(max |C|, max |dC/dt|, their tolerances, whether either is exceeded), at the
-    start time t0 (which driven constraints read)."""
+    """(max |C|, max |dC/dt|, their tolerances, whether either is exceeded, every
+    block's values (`diagnostics.block_values`)), at the start time t0 (which
+    driven blocks read): one program for the start checks."""
     jac = linearize(scene.constraints, state.q, state.v, t0)
-    c = jnp.max(jnp.abs(jac.C), initial=0.0)
-    cdot = jnp.max(jnp.abs(jac.Cdot), initial=0.0)
+    zero = jnp.zeros((0,), state.q.dtype)  # blocks of no rows: nothing violated
+    c = jnp.max(jnp.abs(jac.C if jac.m else zero), initial=0.0)
+    cdot = jnp.max(jnp.abs(jac.Cdot if jac.m else zero), initial=0.0)
     tol_c, tol_cdot = (
         _manifold_tolerance(state.q, state.v) if tol is None else (tol, tol)
     )
-    return c, cdot, tol_c, tol_cdot, (c > tol_c) | (cdot > tol_cdot)
+    values = block_values(scene, state, t0)
+    return c, cdot, tol_c, tol_cdot, (c > tol_c) | (cdot > tol_cdot), values
 
 
 def _check_on_manifold(scene: Scene, state: State, tol, t0=0.0):
-    """Refuse a state off C = 0 or dC/dt = 0 at t0, pointing to pj.project."""
-    if not scene.constraints:
-        return state
+    """Refuse a state off C = 0 or dC/dt = 0 at t0, pointing to pj.project, and a
+    block (a user's function) that is not finite there, naming it."""
+    if not scene.constraints and not any(user_functions(f) for f in scene.forces):
+        return state  # library forces of finite arrays: nothing to evaluate
     t0 = jnp.asarray(t0, state.q.dtype)
-    c, cdot, tol_c, tol_cdot, bad = _violation(scene, state, tol, t0)
+    c, cdot, tol_c, tol_cdot, bad, values = _violation(scene, state, tol, t0)
     hint = (
         "the initial state is off the constraint manifold (|C| or |J v| above "
         "tolerance); call pj.project(scene, state) first, or pass a larger manifold_tol"
     )
     if _checks.concrete(bad):
+        # A traced force (under jax.grad of its parameter) is the rollout's to see.
+        known = all(_checks.concrete(x) for x in jax.tree.leaves(values))
+        blame = describe_nonfinite(scene, values, t0) if known else None
+        if blame is not None:
+            raise ValueError(f"state0: {blame}")
         if bool(bad):
             raise ValueError(
                 f"state0: {hint}: max |C| = {float(c):.3g} (tolerance "
@@ -231,6 +304,8 @@ def _check_on_manifold(scene: Scene, state: State, tol, t0=0.0):
             )
         return state
     _warn_if_geometry_is_traced(scene, state)
+    # Traced (under jit or grad, a fit): a non-finite block is left to the rollout,
+    # whose status says NONFINITE (a fit's loss is then inf, not a crash).
     return eqx.error_if(state, bad, f"particlejax.simulate: {hint}")
 
 
@@ -445,6 +520,34 @@ def _check_solver(solver, controller) -> None:
         )
 
 
+def _check_rows(scene, state0, n_save, steps) -> None:
+    """Refuse, before compiling, saved rows or a force's pair arrays that do not
+    fit in memory (`_check_work`)."""
+    n, d = state0.q.shape
+    size = jnp.dtype(state0.q.dtype).itemsize
+    pairs = max((f.work_bytes(n, d, size) for f in scene.forces), default=0)
+    if pairs > memory_limit():
+        name, way_out = "scene", "split the particles among several scenes"
+    else:
+        name, way_out = (
+            "dt",
+            (
+                "save fewer rows (save_every=k), write them to disk a chunk at a time "
+                "(pj.simulate_to_file), or take a larger dt"
+            ),
+        )
+    rows = float(n_save) * (2 * n * d + 1) * size
+    _check_work(
+        steps,
+        {
+            f"{float(n_save):.4g} saved rows": rows,
+            "an O(n^2) force's pair arrays": float(pairs),
+        },
+        way_out,
+        name,
+    )
+
+
 def _plan(
     scene,
     state0,
@@ -509,6 +612,7 @@ def _plan(
         max_steps = 100_000 if max_steps is None else max_steps
         n_save = 1 + math.ceil((t1 - t0) / (dt * save_every) - 1e-9)
         times = (time(t0), time(t1), time(dt))
+    _check_rows(scene, state0, n_save, max_steps)
     solver = _with_tolerances(solver, controller, state0.q.dtype)
     return _Plan(
         scene, state0, times, solver, controller, int(save_every), n_save, max_steps
@@ -614,7 +718,10 @@ def simulate(
     status = traj.status
     if _checks.concrete(status.code):
         if status.code.ndim == 0 and int(status.code) != OK:
-            raise SimulationError(f"{status.describe(dt)}. {_KEEP}")
+            blame = (
+                blame_blowup(plan.scene, traj, dt) if status.code == NONFINITE else ""
+            )
+            raise SimulationError(f"{status.describe(dt)}. {blame}{_KEEP}")
         return traj
     # Inside a trace the time is not known, the outcome is: its own message.
     return eqx.branched_error_if(
