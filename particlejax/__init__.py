@@ -56,6 +56,7 @@ _EXPORTS = {
     "SimulationError": "integrate",
     "simulate": "integrate",
     "FastProjection": "integrators",
+    "LinearlyImplicitEuler": "integrators",
     "RATTLE": "integrators",
     "FileError": "io",
     "load": "io",
@@ -147,7 +148,7 @@ if TYPE_CHECKING:  # the same names, for type checkers and editors
         Tether,
     )
     from .integrate import RK4, SimulationError, simulate
-    from .integrators import RATTLE, FastProjection
+    from .integrators import RATTLE, FastProjection, LinearlyImplicitEuler
     from .io import FileError, load, save, simulate_to_file
     from .multipliers import (
         CG,

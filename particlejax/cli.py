@@ -69,6 +69,8 @@ SOLVERS = {
     # Position-level projection (pj.integrators): exact constraints, large steps.
     "rattle": ("particlejax.RATTLE", False),
     "fast-projection": ("particlejax.FastProjection", False),
+    # Linearly implicit (backward Euler, one Newton step): stiff springs.
+    "linearly-implicit": ("particlejax.LinearlyImplicitEuler", False),
 }
 RTOL, ATOL = 1e-6, 1e-8  # the adaptive solvers' defaults
 

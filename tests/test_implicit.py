@@ -1,0 +1,264 @@
+"""pj.LinearlyImplicitEuler: the Baraff-Witkin step against the closed form of
+backward Euler on a damped stiff spring (one Newton step is exact on a linear
+force), its order against the spring's exact motion, stable where RK4 blows up,
+pins held exactly, other constraints projected, gradients against central
+finite differences, and the rollout features (throw=False, save_every,
+ensemble, float32, the CLI) working unchanged. float64 unless said.
+"""
+
+import math
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import particlejax as pj
+from particlejax.state import OK, SOLVER_FAILED
+
+KS, KD, STRETCH = 1e4, 2.0, 0.01  # w0 = 100, zeta = 0.01
+
+
+def spring_x(solver, dt, steps, ks=KS, kd=KD):
+    """The spring scene's moving particle, x - rest along the axis, shape (steps+1,)."""
+    scene, s0 = pj.scenes.spring(ks=ks, kd=kd, stretch=STRETCH)
+    traj = pj.simulate(scene, s0, steps * dt, dt, solver=solver)
+    return np.asarray(traj.q[:, 1, 0]) - 1.0
+
+
+def backward_euler(dt, steps, ks=KS, kd=KD):
+    """Backward Euler's iterates of x'' = -ks x - kd x' (m = 1): (I - dt A)^-k y0."""
+    A = np.array([[0.0, 1.0], [-ks, -kd]])
+    step = np.linalg.inv(np.eye(2) - dt * A)
+    y, out = np.array([STRETCH, 0.0]), []
+    for _ in range(steps + 1):
+        out.append(y[0])
+        y = step @ y
+    return np.array(out)
+
+
+def exact(t, ks=KS, kd=KD):
+    """The damped oscillator from x = STRETCH at rest, underdamped (closed form)."""
+    w0, zeta = math.sqrt(ks), kd / (2 * math.sqrt(ks))
+    wd = w0 * math.sqrt(1 - zeta**2)
+    decay = np.exp(-zeta * w0 * t)
+    return STRETCH * decay * (np.cos(wd * t) + zeta * w0 / wd * np.sin(wd * t))
+
+
+@pytest.mark.parametrize("w_dt", [0.5, 100.0])
+def test_one_newton_step_is_backward_euler_on_a_linear_spring(w_dt):
+    dt = w_dt / math.sqrt(KS)
+    x = spring_x(pj.LinearlyImplicitEuler(rtol=1e-14), dt, 40)
+    np.testing.assert_allclose(x, backward_euler(dt, 40), rtol=0, atol=1e-13)
+
+
+def test_stable_at_w_dt_100_where_rk4_blows_up():
+    dt = 100.0 / math.sqrt(KS)
+    scene, s0 = pj.scenes.spring(ks=KS, kd=KD, stretch=STRETCH)
+    rk4 = pj.simulate(scene, s0, 200 * dt, dt, throw=False)
+    assert int(rk4.status.code) != OK
+    x = spring_x(pj.LinearlyImplicitEuler(), dt, 200)
+    assert np.all(np.isfinite(x))
+    # Amplification 1 / |1 - i w dt| < 1 a step: it decays, never grows.
+    assert np.all(np.abs(x[1:]) <= STRETCH)
+    assert abs(x[-1]) < 1e-6 * STRETCH
+
+
+def test_first_order_against_the_exact_motion():
+    # w = 10 over 0.8 periods, w dt = 0.04 to 0.01: the asymptotic range.
+    ks, kd, t1 = 100.0, 0.2, 0.5
+    dts = np.array([4e-3, 2e-3, 1e-3])
+    errors = []
+    for dt in dts:
+        steps = round(t1 / dt)
+        x = spring_x(pj.LinearlyImplicitEuler(rtol=1e-14), dt, steps, ks, kd)
+        t = dt * np.arange(steps + 1)
+        errors.append(np.max(np.abs(x - exact(t, ks, kd))))
+    slope = np.polyfit(np.log(dts), np.log(errors), 1)[0]
+    assert 0.9 <= slope <= 1.15, (slope, errors)
+
+
+def stiff_cloth(rows=4, cols=4, ks=1e5):
+    return pj.scenes.cloth(rows, cols, links="springs", ks=ks)
+
+
+def test_spring_cloth_at_frame_rate_pins_exact_where_rk4_blows_up():
+    scene, s0 = stiff_cloth()
+    dt = 1 / 60
+    rk4 = pj.simulate(scene, s0, 0.5, dt, throw=False)
+    assert int(rk4.status.code) != OK
+    traj = pj.simulate(scene, s0, 2.0, dt, solver=pj.LinearlyImplicitEuler())
+    pins = np.array([0, 3])
+    # Not a bit moved: the pinned particles' dv is 0 in the solve.
+    assert np.array_equal(
+        np.asarray(traj.q[:, pins]), np.broadcast_to(s0.q[pins], (121, 2, 3))
+    )
+    assert np.all(np.asarray(traj.v[:, pins]) == 0)
+    springs = scene.forces[1]
+    length = jnp.linalg.norm(traj.q[:, springs.i] - traj.q[:, springs.j], axis=-1)
+    assert float(jnp.max(jnp.abs(length / springs.rest - 1))) < 1e-2
+    assert float(jnp.max(jnp.abs(traj.q[-1] - s0.q))) > 0.1  # it fell and swung
+
+
+def test_jelly_at_frame_rate():
+    scene, s0 = pj.scenes.jelly()
+    traj = pj.simulate(scene, s0, 3.0, 1 / 60, solver=pj.LinearlyImplicitEuler())
+    # It fell, hit the floor and stays above it (a penetration under 2 cm).
+    assert float(jnp.min(traj.q[:, :, 1])) > -0.02
+    assert float(jnp.max(jnp.abs(traj.v[-1]))) < 1.0
+
+
+def test_rods_are_projected_to_tol_every_step():
+    scene, s0 = pj.scenes.cloth(5, 5)
+    tol = 1e-10
+    traj = pj.simulate(scene, s0, 1.0, 1 / 60, solver=pj.LinearlyImplicitEuler(tol=tol))
+    c, cdot = pj.violation(scene, traj)
+    assert float(jnp.max(c)) <= tol
+    assert float(jnp.max(cdot)) <= 1e-8
+
+
+def test_full_jacobian_with_gmres_agrees_where_both_are_exact():
+    # Undamped springs: the potential's Hessian is the whole Jacobian, so the CG
+    # and GMRES systems are the same (up to the springs' Gauss-Newton part, which
+    # is exact along a spring on a line).
+    cg = spring_x(pj.LinearlyImplicitEuler(rtol=1e-13), 0.05, 20, kd=0.0)
+    full = pj.LinearlyImplicitEuler(jacobian="full", rtol=1e-13)
+    np.testing.assert_allclose(spring_x(full, 0.05, 20, kd=0.0), cg, atol=1e-12)
+
+
+class Swirl(pj.Force):
+    """A non-conservative force, F = c (-y, x): no potential, so the default is
+    the full Jacobian (GMRES)."""
+
+    c: jax.Array
+
+    def force(self, t, q, v, mass):
+        return self.c * jnp.stack([-q[:, 1], q[:, 0]], axis=-1)
+
+
+def test_a_force_without_a_potential_takes_the_full_jacobian():
+    from particlejax.integrators.implicit import _default_jacobian
+
+    scene, s0 = pj.scenes.spring(ks=100.0)
+    assert _default_jacobian(scene, s0.q) == "potential"
+    swirl = pj.Scene(scene.mass, [*scene.forces, Swirl(jnp.asarray(3.0))])
+    assert _default_jacobian(swirl, s0.q) == "full"
+    traj = pj.simulate(swirl, s0, 1.0, 0.05, solver=pj.LinearlyImplicitEuler())
+    assert bool(traj.status.ok)
+
+
+def test_a_linear_solve_that_does_not_converge_is_a_solver_failure():
+    scene, s0 = stiff_cloth()
+    solver = pj.LinearlyImplicitEuler(max_steps=2)
+    traj = pj.simulate(scene, s0, 0.5, 1 / 60, solver=solver, throw=False)
+    assert int(traj.status.code) == SOLVER_FAILED
+    with pytest.raises(pj.SimulationError, match="t = "):
+        pj.simulate(scene, s0, 0.5, 1 / 60, solver=solver)
+
+
+def test_save_every_ensemble_and_float32():
+    scene, s0 = stiff_cloth(3, 3, ks=1e4)
+    solver = pj.LinearlyImplicitEuler()
+    every = pj.simulate(scene, s0, 0.5, 0.05, solver=solver)
+    fifth = pj.simulate(scene, s0, 0.5, 0.05, solver=solver, save_every=5)
+    np.testing.assert_allclose(fifth.q, every.q[::5], rtol=0, atol=1e-12)
+    nudged = pj.State(s0.q, s0.v.at[4, 1].set(0.5))
+    states = jax.tree.map(lambda *x: jnp.stack(x), s0, nudged)
+    batch = pj.ensemble(scene, states, 0.5, 0.05, solver=solver)
+    np.testing.assert_allclose(batch.q[0], every.q, rtol=0, atol=1e-10)
+    with jax.enable_x64(False):
+        scene, s0 = stiff_cloth(3, 3, ks=1e4)
+        traj = pj.simulate(scene, s0, 0.5, 0.05, solver=solver)
+        assert traj.q.dtype == jnp.float32
+        np.testing.assert_allclose(traj.q, every.q, atol=1e-4)
+
+
+def test_driven_constraints_are_refused():
+    scene, s0 = pj.scenes.hoop()
+    with pytest.raises(ValueError, match="driven"):
+        pj.simulate(scene, s0, 0.1, 0.01, solver=pj.LinearlyImplicitEuler())
+
+
+@pytest.mark.parametrize(
+    "kwargs",
+    [dict(jacobian="exact"), dict(rtol=-1.0), dict(max_steps=0), dict(tol=0.0)],
+)
+def test_bad_options_are_refused(kwargs):
+    with pytest.raises(ValueError, match="LinearlyImplicitEuler"):
+        pj.LinearlyImplicitEuler(**kwargs)
+
+
+PARAMETERS = {"ks": 60.0, "kd": 0.3, "rest": 1.1, "mass": 0.7, "g": 9.81}
+
+
+def _loss(p):
+    """A 3 x 3 spring cloth hung by two pinned corners, built from p (rest scales
+    every rest length, so the start is stretched or slack), over 0.5 s."""
+    x, z = np.meshgrid(np.arange(3.0), np.arange(3.0))
+    q0 = jnp.asarray(np.stack([x.ravel(), np.zeros(9), z.ravel()], axis=-1))
+    from particlejax.scenes import grid_edges
+
+    i, j = grid_edges(3, 3, diagonals=True)
+    rest = p["rest"] * jnp.linalg.norm(q0[i] - q0[j], axis=-1)
+    scene = pj.Scene(
+        jnp.full(9, p["mass"]),
+        [
+            pj.Gravity(jnp.stack([0.0, -p["g"], 0.0])),
+            pj.Springs(i, j, rest, p["ks"], p["kd"]),
+        ],
+        [pj.Pin([0, 2], q0[np.array([0, 2])])],
+    )
+    solver = pj.LinearlyImplicitEuler(rtol=1e-14)
+    traj = pj.simulate(scene, pj.State(q0), 0.5, 0.05, solver=solver)
+    w = jnp.asarray(np.random.default_rng(0).normal(size=traj.q.shape))
+    return jnp.sum(w * traj.q) + 0.1 * jnp.sum(w * traj.v)
+
+
+def test_gradients_match_central_differences():
+    p = {k: jnp.asarray(v) for k, v in PARAMETERS.items()}
+    f = jax.jit(_loss)
+    grad = jax.jit(jax.grad(_loss))(p)
+    for key, value in PARAMETERS.items():
+        h = 1e-5 * max(1.0, abs(value))
+        fd = (float(f({**p, key: p[key] + h})) - float(f({**p, key: p[key] - h}))) / (
+            2 * h
+        )
+        assert abs(fd) > 1e-3, key
+        assert float(grad[key]) == pytest.approx(fd, rel=1e-6), key
+
+
+def test_gradient_through_a_rod_projection_raises_a_clear_error():
+    def loss(g):
+        scene, s0 = pj.scenes.chain(2, g=g)
+        traj = pj.simulate(scene, s0, 0.1, 0.05, solver=pj.LinearlyImplicitEuler())
+        return jnp.sum(traj.q)
+
+    with pytest.raises(ValueError, match="gradients are not available"):
+        jax.grad(loss)(9.81)
+
+
+def test_the_cli_runs_it(tmp_path):
+    from particlejax import cli
+
+    out = tmp_path / "jelly.npz"
+    code = cli.main(
+        [
+            "run",
+            "jelly",
+            "--t1",
+            "0.5",
+            "--dt",
+            str(1 / 60),
+            "--solver",
+            "linearly-implicit",
+            "--out",
+            str(out),
+        ]
+    )
+    assert code == 0
+    assert pj.load(out).q.shape[0] == 31
+
+
+if __name__ == "__main__":
+    sys.exit(pytest.main([__file__, "-q", "-n", "0"]))
