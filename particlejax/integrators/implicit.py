@@ -140,7 +140,7 @@ class LinearlyImplicitEuler(_base.AbstractProjection):
         rtol = eps**0.5 if self.rtol is None else self.rtol
         # An absolute floor on the scale of the right-hand side: lineax tests each
         # component against atol + rtol |b_i|, and components of b may be 0.
-        scale = jnp.max(jnp.abs(rhs), initial=0.0)
+        scale = jax.lax.stop_gradient(jnp.max(jnp.abs(rhs), initial=0.0))
         atol = (rtol + eps) * scale if self.atol is None else self.atol
         structure = jax.ShapeDtypeStruct(q0.shape, dtype)
         if jacobian == "potential":
@@ -155,7 +155,13 @@ class LinearlyImplicitEuler(_base.AbstractProjection):
         guess = {"y0": jax.lax.stop_gradient(solver_state)}
         sol = lx.linear_solve(operator, rhs, solver, options=guess, throw=False)
         dv = free * sol.value / root_m
-        result = diffrax.RESULTS.promote(sol.result)
+        # A solve that did not converge is this step's failure, not the
+        # rollout's step cap (diffrax's max_steps_reached).
+        result = diffrax.RESULTS.where(
+            sol.result == lx.RESULTS.successful,
+            diffrax.RESULTS.successful,
+            diffrax.RESULTS.nonlinear_max_steps_reached,
+        )
         v1 = v0 + dv
         q1 = q0 + h * v1
         if _projected(scene):
