@@ -169,7 +169,7 @@ def test_save_every_ensemble_and_float32():
     np.testing.assert_allclose(batch.q[0], every.q, rtol=0, atol=1e-10)
     with jax.enable_x64(False):
         scene, s0 = stiff_cloth(3, 3, ks=1e4)
-        traj = pj.simulate(scene, s0, 0.5, 0.05, solver=solver)
+        traj = pj.simulate(scene, s0, 0.5, 0.05, solver=pj.LinearlyImplicitEuler())
         assert traj.q.dtype == jnp.float32
         np.testing.assert_allclose(traj.q, every.q, atol=1e-4)
 

@@ -86,6 +86,18 @@ def test_kvaerno5_stable_at_100():
     assert e[-1] < e[0]
 
 
+def test_linearly_implicit_euler_stable_at_100_where_rk4_fails():
+    # Backward Euler on the undamped oscillator: |R(i x)|^2 = 1 / (1 + x^2) a
+    # step, exactly (one Newton step solves the linear spring), so 50 steps of
+    # w dt = 100 damp the energy by (1 + 1e4)^-50 -- to round-off of the spring's
+    # rest state, never up.
+    e = spring_energy(pj.LinearlyImplicitEuler(rtol=1e-14), 100.0, steps=3)
+    assert np.all(np.diff(e) < 0)
+    np.testing.assert_allclose(e[1:] / e[:-1], 1 / (1 + 100.0**2), rtol=1e-6)
+    e = spring_energy(pj.LinearlyImplicitEuler(), 2.9, periods=100)
+    assert np.all(np.isfinite(e)) and e.max() <= e[0]
+
+
 def test_rod_chain_stable_where_stiff_spring_chain_explodes():
     links, dt, t1 = 8, 2e-3, 0.5
     # The springs' fastest mode puts RK4 at w_max dt = 3.98 > 2 sqrt 2; its

@@ -14,6 +14,9 @@ Sections (all by default):
     large_steps  (only when named) the rod cloth at dt = 1/60 s: FastProjection
                against RK4 and MuJoCo's flex cloth (large_steps.py; also
                `python -m particlejax.bench.large_steps` with its own options)
+    stiff_springs  (only when named) the stiff spring cloth and the jelly at
+               dt = 1/60 s: LinearlyImplicitEuler against fine-step RK4
+               (stiff_springs.py; also `python -m particlejax.bench.stiff_springs`)
 
 Writes DIR/results.json (everything), one CSV a table, and PNG charts
 (`particlejax.bench.charts`). Runs in float64. --quick is a subset for a smoke
@@ -46,7 +49,7 @@ def _parser(prog: str):
     p.add_argument(
         "--only",
         nargs="+",
-        choices=SECTIONS + ("large_steps",),
+        choices=SECTIONS + ("large_steps", "stiff_springs"),
         default=None,
         help="sections to run",
     )
@@ -237,6 +240,17 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
         large_steps.main(argv)
         with open(os.path.join(args.out, "large_steps.json")) as f:
             results["large_steps"] = json.load(f)
+
+    if "stiff_springs" in sections:
+        from . import stiff_springs
+
+        log("stiff springs: the spring cloth and the jelly at dt = 1/60 s")
+        argv = ["--out", args.out, "--repeats", str(args.repeats or 1)]
+        if quick:
+            argv += ["--sizes", "8", "--seconds", "1"]
+        stiff_springs.main(argv)
+        with open(os.path.join(args.out, "stiff_springs.json")) as f:
+            results["stiff_springs"] = json.load(f)
 
     results["wall_s"] = time.perf_counter() - start
     with open(os.path.join(args.out, "results.json"), "w") as f:

@@ -1,0 +1,154 @@
+"""Stiff springs at frame rate: pj.LinearlyImplicitEuler against RK4.
+
+    python -m particlejax.bench.stiff_springs [--sizes 32] [--ks 1e5] [--seconds 2]
+
+The spring cloth (`pj.scenes.cloth(n, n, links="springs", ks=...)`: structural
+and shear springs, two pinned corners) with ks high enough that RK4 needs
+dt <= 1e-4 (its largest rest frequency w_max, measured here by power iteration
+on M^-1 Hess U, puts RK4's limit at 2.83 / w_max), and `pj.scenes.jelly`, each
+at dt = 1/60 s with the linearly implicit step: wall time per frame (median of
+repeats after compiling), max spring strain over every frame, and the error
+against RK4 at a step well inside its limit (the reference), at the frame times.
+Writes OUT/stiff_springs.json. float64.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+
+def highest_frequency(scene, state, iterations=200):
+    """w_max of M^-1 Hess U at `state` (power iteration), rad/s."""
+    import particlejax as pj  # noqa: F401
+
+    def energy(q):
+        return sum(
+            f.potential(q, scene.mass)
+            for f in scene.forces
+            if f.potential(q, scene.mass) is not None
+        )
+
+    w = jnp.where(jnp.isfinite(scene.mass), 1.0 / scene.mass, 0.0)[:, None]
+    hv = jax.jit(lambda u: w * jax.jvp(jax.grad(energy), (state.q,), (u,))[1])
+    u = jax.random.normal(jax.random.key(0), state.q.shape, state.q.dtype)
+    lam = 0.0
+    for _ in range(iterations):
+        u = hv(u)
+        lam = float(jnp.linalg.norm(u))
+        u = u / lam
+    return math.sqrt(lam)
+
+
+def _timed(fn, repeats):
+    out = jax.block_until_ready(fn())
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        jax.block_until_ready(fn())
+        times.append(time.perf_counter() - start)
+    return out, float(np.median(times))
+
+
+def strain(scene, q):
+    """max |(|q_i - q_j| - rest) / rest| over the Springs block, all rows."""
+    import particlejax as pj
+
+    s = next(f for f in scene.forces if isinstance(f, pj.Springs))
+    length = jnp.linalg.norm(q[..., s.i, :] - q[..., s.j, :], axis=-1)
+    return float(jnp.max(jnp.abs(length / s.rest - 1)))
+
+
+def case(name, scene, state0, seconds, *, repeats, rk4_dt, log=print):
+    import particlejax as pj
+
+    dt = 1 / 60
+    frames = round(seconds / dt)
+    t1 = frames * dt
+    solver = pj.LinearlyImplicitEuler()
+    traj, wall = _timed(
+        lambda: pj.simulate(scene, state0, t1, dt, solver=solver, throw=False),
+        repeats,
+    )
+    ok = bool(traj.status.ok)
+    w_max = highest_frequency(scene, state0)
+    every = round(dt / rk4_dt)
+    rk4_dt = dt / every
+    ref, rk4_wall = _timed(
+        lambda: pj.simulate(scene, state0, t1, rk4_dt, save_every=every), 1
+    )
+    error = np.abs(np.asarray(traj.q) - np.asarray(ref.q)).max(axis=(1, 2))
+    fell = np.abs(np.asarray(ref.q) - np.asarray(state0.q)).max(axis=(1, 2))
+    row = {
+        "scene": name,
+        "particles": int(state0.q.shape[0]),
+        "w_max": w_max,
+        "rk4_dt_limit": 2.83 / w_max,
+        "frames": frames,
+        "ok": ok,
+        "ms_per_frame": 1e3 * wall / frames,
+        "max_strain": strain(scene, traj.q),
+        "max_error": float(error.max()),
+        "final_error": float(error[-1]),
+        "max_displacement": float(fell.max()),
+        "reference_dt": rk4_dt,
+        "reference_ms_per_frame": 1e3 * rk4_wall / frames,
+        "reference_max_strain": strain(scene, ref.q),
+    }
+    log(
+        f"  {name}: w_max {w_max:.0f} rad/s (RK4 needs dt <= {row['rk4_dt_limit']:.2e})"
+        f"; LinearlyImplicitEuler dt 1/60: {'ok' if ok else 'FAILED'}, "
+        f"{row['ms_per_frame']:.1f} ms/frame, strain {row['max_strain']:.2e}, "
+        f"error vs RK4 dt {rk4_dt:.1e}: max {row['max_error']:.3g} "
+        f"(motion {row['max_displacement']:.3g}); RK4 "
+        f"{row['reference_ms_per_frame']:.1f} ms/frame"
+    )
+    return row
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m particlejax.bench.stiff_springs")
+    p.add_argument("--sizes", type=int, nargs="+", default=[32])
+    p.add_argument("--ks", type=float, default=1e5)
+    p.add_argument("--seconds", type=float, default=2.0)
+    p.add_argument("--repeats", type=int, default=1)
+    p.add_argument("--rk4-dt", type=float, default=2e-5)
+    p.add_argument("--no-jelly", action="store_true")
+    p.add_argument("--out", default="bench-results")
+    args = p.parse_args(argv)
+    jax.config.update("jax_enable_x64", True)
+    import particlejax as pj
+
+    rows = []
+    for n in args.sizes:
+        scene, s0 = pj.scenes.cloth(n, n, links="springs", ks=args.ks)
+        rows.append(
+            case(
+                f"spring cloth {n}x{n} ks={args.ks:g}",
+                scene,
+                s0,
+                args.seconds,
+                repeats=args.repeats,
+                rk4_dt=args.rk4_dt,
+            )
+        )
+    if not args.no_jelly:
+        scene, s0 = pj.scenes.jelly()
+        rows.append(
+            case("jelly 4x4", scene, s0, 3.0, repeats=args.repeats, rk4_dt=1e-4)
+        )
+    os.makedirs(args.out, exist_ok=True)
+    with open(os.path.join(args.out, "stiff_springs.json"), "w") as f:
+        json.dump({"load": os.getloadavg(), "rows": rows}, f, indent=1)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
