@@ -57,6 +57,12 @@ METHODS = {
         Method("Tsit5+PID", diffrax.Tsit5, True, 6, True, 5),
         Method("Dopri8+PID", diffrax.Dopri8, True, 13, True, 8),
         Method("Kvaerno5+PID", diffrax.Kvaerno5, True, None, False, 5),
+        # The large-step integrators evaluate the forces, not the vector field
+        # (no multiplier solve): evals counts force evaluations a step; their
+        # projections' and linear solves' cost shows in the wall time only.
+        Method("RATTLE", pj.RATTLE, False, 2, False, 2),
+        Method("FastProjection", pj.FastProjection, False, 1, False, 1),
+        Method("LinearlyImplicitEuler", pj.LinearlyImplicitEuler, False, 1, False, 1),
     ]
 }
 

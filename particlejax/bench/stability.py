@@ -29,6 +29,11 @@ ENERGY_FACTOR = 100.0  # "bounded": energy never above 100 x its start
 STRETCH = 0.01  # x100 in energy is x10 in amplitude: still 0.1 < rest length 1
 
 EXPLICIT = ["Euler", "SemiImplicitEuler", "Midpoint", "Heun", "RK4", "Tsit5", "Dopri8"]
+# The large-step integrators on the unconstrained oscillator: RATTLE is velocity
+# Verlet and FastProjection symplectic Euler (both: trace 2 - x^2, det 1, as
+# SemiImplicitEuler's map); LinearlyImplicitEuler is backward Euler, R = 1/(1 - z).
+LARGE_STEPS = ["RATTLE", "FastProjection", "LinearlyImplicitEuler"]
+_AS_SEMI_IMPLICIT = ("RATTLE", "FastProjection")
 
 
 # -- (a) theory ---------------------------------------------------------------------
@@ -50,6 +55,8 @@ def stability_function(name: str, z):
     z = np.asarray(z, complex)
     if name == "Euler":
         return 1 + z
+    if name == "LinearlyImplicitEuler":
+        return 1 / (1 - z)
     solver = METHODS[name].make() if name in METHODS else getattr(diffrax, name)()
     A, b = _tableau_matrices(solver.tableau)
     eye, ones = np.eye(A.shape[0]), np.ones(A.shape[0])
@@ -72,7 +79,7 @@ def amplification(name: str, x) -> np.ndarray:
     """|R(i x)| for x = w dt, shape of x; for SemiImplicitEuler the spectral radius
     of its step matrix (1 for x <= 2: it is symplectic)."""
     x = np.asarray(x, float)
-    if name == "SemiImplicitEuler":
+    if name == "SemiImplicitEuler" or name in _AS_SEMI_IMPLICIT:
         return np.max(np.abs(np.linalg.eigvals(_sie_matrix(x))), axis=-1)
     return np.abs(stability_function(name, 1j * x))
 
@@ -94,7 +101,7 @@ def stability_limit(name: str) -> float:
     """The imaginary-axis limit: the largest x with |R(i y)| <= 1 for all
     0 < y <= x; 0 when |R(i y)| > 1 for small y (the method is slowly unstable
     there, however small dt), inf for an A-stable method."""
-    if name == "SemiImplicitEuler":
+    if name == "SemiImplicitEuler" or name in _AS_SEMI_IMPLICIT:
         return 2.0  # trace of the step matrix 2 - x^2 leaves [-2, 2] at x = 2
     if name not in EXPLICIT:
         return math.inf
@@ -152,7 +159,7 @@ def _sie_bounded(xs, periods, factor):
     return ok
 
 
-def theory(names=EXPLICIT + ["Kvaerno5"]) -> dict:
+def theory(names=EXPLICIT + ["Kvaerno5"] + LARGE_STEPS) -> dict:
     """|R(i x)| on x in [0, 4] for the chart, the imaginary-axis limits, and the
     predicted bounded-energy limit of (b)."""
     x = np.linspace(0.0, 4.0, 801)
