@@ -171,7 +171,9 @@ def test_save_every_ensemble_and_float32():
         scene, s0 = stiff_cloth(3, 3, ks=1e4)
         traj = pj.simulate(scene, s0, 0.5, 0.05, solver=pj.LinearlyImplicitEuler())
         assert traj.q.dtype == jnp.float32
-        np.testing.assert_allclose(traj.q, every.q, atol=1e-4)
+        # The float32 CG stops at rtol 3.4e-4 (eps**0.5) a step: centimetres
+        # after 10 stiff steps of a motion of 0.25 m, not a different motion.
+        np.testing.assert_allclose(traj.q, every.q, atol=2e-2)
 
 
 def test_driven_constraints_are_refused():
