@@ -17,6 +17,9 @@ Sections (all by default):
     stiff_springs  (only when named) the stiff spring cloth and the jelly at
                dt = 1/60 s: LinearlyImplicitEuler against fine-step RK4
                (stiff_springs.py; also `python -m particlejax.bench.stiff_springs`)
+    energy_drift  (only when named) the double pendulum's energy error, RK4 with
+               Baumgarte against RATTLE, over 200 s (energy_drift.py; `python -m
+               particlejax.bench.energy_drift --t1 1e4` for the full horizon)
 
 Writes DIR/results.json (everything), one CSV a table, and PNG charts
 (`particlejax.bench.charts`). Runs in float64. --quick is a subset for a smoke
@@ -49,7 +52,7 @@ def _parser(prog: str):
     p.add_argument(
         "--only",
         nargs="+",
-        choices=SECTIONS + ("large_steps", "stiff_springs"),
+        choices=SECTIONS + ("large_steps", "stiff_springs", "energy_drift"),
         default=None,
         help="sections to run",
     )
@@ -251,6 +254,14 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
         stiff_springs.main(argv)
         with open(os.path.join(args.out, "stiff_springs.json")) as f:
             results["stiff_springs"] = json.load(f)
+
+    if "energy_drift" in sections:
+        from . import energy_drift
+
+        log("energy drift: the double pendulum, RK4 against RATTLE")
+        energy_drift.main(["--out", args.out, "--t1", "20" if quick else "200"])
+        with open(os.path.join(args.out, "energy_drift.json")) as f:
+            results["energy_drift"] = json.load(f)
 
     results["wall_s"] = time.perf_counter() - start
     with open(os.path.join(args.out, "results.json"), "w") as f:
