@@ -58,6 +58,7 @@ _EXPORTS = {
     "SimulationError": "integrate",
     "simulate": "integrate",
     "FastProjection": "integrators",
+    "LinearlyImplicitEuler": "integrators",
     "RATTLE": "integrators",
     "FileError": "io",
     "load": "io",
@@ -152,7 +153,7 @@ if TYPE_CHECKING:  # the same names, for type checkers and editors
         Tether,
     )
     from .integrate import RK4, SimulationError, simulate
-    from .integrators import RATTLE, FastProjection
+    from .integrators import RATTLE, FastProjection, LinearlyImplicitEuler
     from .io import FileError, load, save, simulate_to_file
     from .multipliers import (
         CG,
