@@ -598,9 +598,7 @@ def _multipliers(arrays) -> tuple | None:
 
 def _trajectory(arrays) -> Trajectory:
     t, q, v = (jnp.asarray(arrays[k]) for k in ("t", "q", "v"))
-    return Trajectory(
-        t, q, v, status=_status(arrays), multipliers=_multipliers(arrays)
-    )
+    return Trajectory(t, q, v, status=_status(arrays), multipliers=_multipliers(arrays))
 
 
 def load(path: PathLike) -> Trajectory:
