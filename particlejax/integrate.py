@@ -17,6 +17,7 @@ from typing import ClassVar
 
 import diffrax
 import equinox as eqx
+import equinox.internal as eqxi
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -317,6 +318,112 @@ def _with_tolerances(solver, controller, dtype):
     )
 
 
+# Fixed steps of these solvers run in `_fixed_steps`, a lax.scan; any other solver,
+# an explicit adjoint, a progress meter or extra diffrax options go through
+# diffrax.diffeqsolve.
+def _lean_solvers():
+    return (RK4, diffrax.Euler, diffrax.SemiImplicitEuler, diffrax.AbstractERK)
+
+
+# Reverse mode recomputes each saved segment once (jax.checkpoint over it) and, in
+# segments longer than this many steps, blocks of about its square root once more,
+# so the memory of a gradient grows with the saved rows and sqrt(save_every), not
+# with the number of steps.
+SEGMENT_STEPS = 128
+
+
+def _scan_steps(step, carry, t0s, t1s):
+    """`step` over the steps t0s[k] -> t1s[k], shape (K,), as one lax.scan; for K >
+    SEGMENT_STEPS, as blocks of ~sqrt(K) steps, each recomputed in reverse mode."""
+    k = t0s.shape[0]
+    body = lambda c, tt: (step(c, *tt), None)
+    if k <= SEGMENT_STEPS:
+        return jax.lax.scan(body, carry, (t0s, t1s))[0]
+    size = math.isqrt(k)
+    blocks, rest = divmod(k, size)
+    block = jax.checkpoint(lambda c, tt: (jax.lax.scan(body, c, tt)[0], None))
+    head = lambda x: x[: blocks * size].reshape(blocks, size)
+    carry = jax.lax.scan(block, carry, (head(t0s), head(t1s)))[0]
+    if rest:
+        carry = jax.lax.scan(body, carry, (t0s[blocks * size :], t1s[blocks * size :]))[
+            0
+        ]
+    return carry
+
+
+def _fixed_steps(terms, solver, y0, ts, save_every, n_save, n_steps):
+    """A fixed-step rollout over the grid ts, shape (N + 1,), as diffrax.diffeqsolve
+    runs it with `SaveAt(t0=True, steps=save_every, t1=True)` and the non-finite
+    event, without its general loop: (rows t (n_save,), rows y (n_save, ...), the
+    code, the time reached, the steps taken).
+
+    Steps are the solver's own `step`, so every state is bit for bit diffrax's. The
+    rows are the ends of segments of save_every steps (an outer lax.scan), each
+    segment an inner lax.scan under jax.checkpoint. After the first state out of
+    range the loop stops: that state is the last row, later rows are inf. Stopped
+    steps are not skipped but recomputed from y0 and discarded (a `where` on both
+    sides: a cond per step costs more, and under vmap runs both branches anyway),
+    which keeps their cotangents finite.
+    """
+    t_end = ts[-1]
+    floor = t_end
+    for _ in range(100):  # diffrax rounds a step ending within 100 ulps onto t1
+        floor = eqxi.prevbefore(floor)
+    t0s = jnp.minimum(ts[:n_steps], t_end)
+    t1s = ts[1 : n_steps + 1]
+    t1s = jnp.where(t1s > floor, t_end, t1s)
+    state0 = solver.init(terms, t0s[0], t1s[0], y0, None)
+    select = lambda p, a, b: jax.tree.map(lambda a, b: jnp.where(p, a, b), a, b)
+
+    def step(carry, t0, t1):
+        y, state, alive, t_stop, taken = carry
+        y_in, state_in = select(alive, (y, state), (y0, state0))
+        y1, _, _, state1, _ = solver.step(terms, t0, t1, y_in, None, state_in, False)
+        y1, state1 = select(alive, (y1, state1), (y, state))
+        stops = alive & _nonfinite(t1, y1, None)
+        taken = taken + alive.astype(taken.dtype)
+        return y1, state1, alive & ~stops, jnp.where(stops, t1, t_stop), taken
+
+    @jax.checkpoint
+    def segment(carry, tt):
+        alive_before = carry[2]
+        carry = _scan_steps(step, carry, *tt)
+        y, _, alive, t_stop, _ = carry
+        inf = jax.tree.map(lambda x: jnp.full_like(x, jnp.inf), y)
+        row_y = select(alive_before, y, inf)
+        row_t = jnp.where(alive_before, jnp.where(alive, tt[1][-1], t_stop), jnp.inf)
+        return carry, (row_t, row_y)
+
+    carry = (
+        y0,
+        state0,
+        jnp.array(True),
+        jnp.asarray(jnp.inf, ts.dtype),
+        jnp.array(0),
+    )
+    segments, rest = divmod(n_steps, save_every)
+    rows_t, rows_y = [ts[:1]], [jax.tree.map(lambda x: x[None], y0)]
+    if segments:
+        split = lambda x: x[: segments * save_every].reshape(segments, save_every)
+        carry, (row_t, row_y) = jax.lax.scan(segment, carry, (split(t0s), split(t1s)))
+        rows_t.append(row_t)
+        rows_y.append(row_y)
+    if rest:
+        tail = (t0s[segments * save_every :], t1s[segments * save_every :])
+        carry, (row_t, row_y) = segment(carry, tail)
+        rows_t.append(row_t[None])
+        rows_y.append(jax.tree.map(lambda x: x[None], row_y))
+    _, _, alive, t_stop, taken = carry
+    rows_t = jnp.concatenate(rows_t)
+    rows_y = jax.tree.map(lambda *xs: jnp.concatenate(xs), *rows_y)
+    assert rows_t.shape[0] == n_save
+    stopped = ~alive
+    complete = OK if n_steps == ts.shape[0] - 1 else MAX_STEPS
+    code = jnp.where(stopped, jnp.asarray(NONFINITE), jnp.asarray(complete))
+    t_reached = jnp.where(stopped, t_stop, t1s[-1])
+    return rows_t, rows_y, code, t_reached, taken
+
+
 @eqx.filter_jit
 def _rollout(
     scene,
@@ -344,6 +451,29 @@ def _rollout(
     else:
         term = diffrax.ODETerm(vector_field(scene, state0.d))
         y0 = state0
+    lean = (
+        isinstance(controller, _Grid)
+        and adjoint is None
+        and isinstance(progress_meter, diffrax.NoProgressMeter)
+        and not diffrax_options
+        and isinstance(solver, _lean_solvers())
+    )
+    if lean:
+        # diffrax wraps the terms to integrate backwards (times by a direction of
+        # +-1); at +1 that is exact, so the bare terms give the same steps.
+        ts, ys, code, t_reached, steps = _fixed_steps(
+            term,
+            solver,
+            y0,
+            controller.ts,
+            save_every,
+            n_save,
+            min(max_steps, controller.ts.shape[0] - 1),
+        )
+        q, v = ys if isinstance(ys, tuple) else (ys.q, ys.v)
+        return Trajectory(ts, q, v, Status(code=code, t=t_reached, steps=steps))
+    if adjoint is None:
+        adjoint = diffrax.RecursiveCheckpointAdjoint()
     if isinstance(controller, _Grid):
         # Save every k-th step itself: exact values, no interpolation.
         rows = diffrax.SubSaveAt(t0=True, steps=save_every, t1=True)
@@ -586,8 +716,6 @@ def simulate(
         max_steps=max_steps,
         manifold_tol=manifold_tol,
     )
-    if adjoint is None:
-        adjoint = diffrax.RecursiveCheckpointAdjoint()
     meter = diffrax.TqdmProgressMeter() if progress else diffrax.NoProgressMeter()
     traj = _rollout(
         plan.scene,
