@@ -1,30 +1,34 @@
-"""Memory and time of gradients through long rollouts (checkpointed adjoint).
+"""Memory and time of gradients through long rollouts.
 
-    python -m particlejax.bench.gradients [--steps 1000 10000 100000] [--out FILE]
+    python -m particlejax.bench.gradients [--steps 1000 10000 100000]
+        [--cases chain8 cloth10 mjx] [--diffrax] [--out FILE]
 
-For an 8-link chain (`pj.scenes.chain(8)`, float64, RK4, dt = 1e-3) and each number
-of steps T, one fresh subprocess per (T, mode) measures
+Cases (float64, dt = 1e-3, RK4, the loss on 100 saved frames: save_every = T / 100,
+so the saved rows are the same at every T and what grows is the adjoint's memory):
 
-- forward: jit(loss)(scene), the rollout alone;
-- grad: jit(value_and_grad(loss))(scene) with respect to every float leaf of the
-  scene and the initial state, through `pj.simulate`'s default adjoint
-  (diffrax.RecursiveCheckpointAdjoint, about sqrt(2 T) checkpoints);
+- chain8: `pj.scenes.chain(8)` (the tridiagonal multiplier solve);
+- cloth10: `pj.scenes.cloth(10, 10)`, 180 rods (the solver `pj.Auto()` picks);
+- mjx: MuJoCo's MJX (`mujoco.mjx`, optional: skipped when it does not import) on
+  the equivalent 8-link planar hinge chain (bench/scale.py's model), its RK4, the
+  same rollout as a two-level lax.scan with jax.checkpoint per saved segment.
+
+For each case and number of steps T, one fresh subprocess per mode measures
+
+- forward: jit(loss), the rollout alone;
+- grad: jit(value_and_grad(loss)) with respect to every float leaf of the scene
+  and the initial state (for mjx: the initial qpos and qvel), through
+  `pj.simulate`'s default reverse pass (fixed steps: segments of save_every steps
+  under jax.checkpoint, `particlejax.integrate._fixed_steps`);
+- diffrax (with --diffrax): the same gradient through
+  diffrax.RecursiveCheckpointAdjoint, the path an explicit adjoint= takes;
 
 reporting the best wall time of a few runs after compilation, the process's peak
 resident memory (ru_maxrss: the process is fresh, so this is this mode's peak, the
 interpreter and XLA runtime included), and XLA's own account of the compiled
-program (`memory_analysis()`: temporary buffers, which is where a stored trajectory
-or the checkpoints live).
+program (`memory_analysis()`: temporary buffers, where checkpoints live).
 
-- scan (a reference, with --no-scan to skip): the same gradient through a
-  two-level lax.scan with jax.checkpoint per segment, no diffrax.
-
-The loss reads a subsampled trajectory (save_every = T / 100, so 101 rows at every
-T): with save_every = 1 the saved trajectory itself would be O(T), and we want to
-see the adjoint's memory, not the output's.
-
-Targets (issue 4): peak memory at 1e5 steps <= 3x that at 1e3; gradient time <= 5x
-the forward rollout's at each T.
+Targets (issue 16): value-and-grad <= 3x the forward rollout at every T; peak memory
+flat in T (at the largest T <= 1.5x that at the smallest).
 """
 
 from __future__ import annotations
@@ -37,9 +41,49 @@ import sys
 import time
 
 ROWS = 100
+CASES = ("chain8", "cloth10", "mjx")
 
 
-def _worker(steps: int, mode: str, repeats: int, checkpoints: int | None) -> dict:
+def _scene(pj, case):
+    if case == "chain8":
+        return pj.scenes.chain(8)
+    return pj.scenes.cloth(10, 10)
+
+
+def _mjx_loss(steps, dt, save_every):
+    """(loss, its argument) for MJX's 8-link chain, or None without mujoco.mjx."""
+    import jax
+    import jax.numpy as jnp
+
+    try:
+        import mujoco
+        from mujoco import mjx
+    except ImportError:
+        return None
+    from .scale import mujoco_chain_xml
+
+    model = mujoco.MjModel.from_xml_string(mujoco_chain_xml(8, dt))
+    mx = mjx.put_model(model)
+    data = mjx.make_data(mx)
+    x0 = (jnp.full(8, 0.1), jnp.zeros(8))
+
+    def loss(x):
+        d = data.replace(qpos=x[0], qvel=x[1])
+
+        @jax.checkpoint
+        def segment(d, _):
+            d, _ = jax.lax.scan(
+                lambda d, _: (mjx.step(mx, d), None), d, None, length=save_every
+            )
+            return d, d.qpos
+
+        _, qs = jax.lax.scan(segment, d, None, length=steps // save_every)
+        return jnp.mean(qs**2)
+
+    return loss, x0
+
+
+def _worker(case: str, steps: int, mode: str, repeats: int) -> dict:
     import diffrax
     import equinox as eqx
     import jax
@@ -48,23 +92,27 @@ def _worker(steps: int, mode: str, repeats: int, checkpoints: int | None) -> dic
     jax.config.update("jax_enable_x64", True)
     import particlejax as pj
 
-    scene, state0 = pj.scenes.chain(8)
     dt = 1e-3
-    adjoint = diffrax.RecursiveCheckpointAdjoint(checkpoints)
     save_every = max(1, steps // ROWS)
-    # Every float leaf of the scene (masses, gravity, rod lengths, Baumgarte
-    # gains) and the initial state.
-    diff, static = eqx.partition((scene, state0), eqx.is_inexact_array)
+    if case == "mjx":
+        made = _mjx_loss(steps, dt, save_every)
+        if made is None:
+            return {"case": case, "steps": steps, "mode": mode, "skipped": True}
+        loss, diff = made
+    else:
+        scene, state0 = _scene(pj, case)
+        adjoint = diffrax.RecursiveCheckpointAdjoint() if mode == "diffrax" else None
+        # Every float leaf of the scene (masses, gravity, rod lengths, Baumgarte
+        # gains) and the initial state.
+        diff, static = eqx.partition((scene, state0), eqx.is_inexact_array)
 
-    def loss(diff):
-        sc, s0 = eqx.combine(diff, static)
-        traj = pj.simulate(
-            sc, s0, steps * dt, dt, save_every=save_every, adjoint=adjoint
-        )
-        return jnp.mean(traj.q[:, 1:] ** 2)
+        def loss(diff):
+            sc, s0 = eqx.combine(diff, static)
+            traj = pj.simulate(
+                sc, s0, steps * dt, dt, save_every=save_every, adjoint=adjoint
+            )
+            return jnp.mean(traj.q[:, 1:] ** 2)
 
-    if mode == "scan":
-        loss = _scan_loss(pj, static, steps, dt, save_every)
     fn = jax.jit(loss if mode == "forward" else jax.value_and_grad(loss))
     t0 = time.perf_counter()
     compiled = fn.lower(diff).compile()
@@ -78,73 +126,27 @@ def _worker(steps: int, mode: str, repeats: int, checkpoints: int | None) -> dic
         times.append(time.perf_counter() - t0)
     ok = all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree.leaves(out))
     return {
+        "case": case,
         "steps": steps,
         "mode": mode,
         "seconds": min(times),
         "compile_seconds": compile_s,
         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
         "xla_temp_mb": getattr(stats, "temp_size_in_bytes", 0) / 2**20,
-        "xla_total_mb": sum(
-            getattr(stats, k, 0)
-            for k in (
-                "temp_size_in_bytes",
-                "argument_size_in_bytes",
-                "output_size_in_bytes",
-            )
-        )
-        / 2**20,
         "finite": ok,
         "device": str(jax.devices()[0]),
     }
 
 
-def _scan_loss(pj, static, steps, dt, save_every):
-    """A reference, not the library's path: the same RK4 rollout as a two-level
-    lax.scan (steps / save_every segments of save_every steps), each segment under
-    jax.checkpoint, so reverse mode stores one state per segment and recomputes
-    inside. It shows the cost of a vjp of the vector field without diffrax's
-    per-step machinery."""
-    import equinox as eqx
-    import jax
-    import jax.numpy as jnp
-
-    def rk4(f, y, h):
-        def add(a, b, c):
-            return jax.tree.map(lambda x, y: x + c * y, a, b)
-
-        k1 = f(0.0, y)
-        k2 = f(0.0, add(y, k1, h / 2))
-        k3 = f(0.0, add(y, k2, h / 2))
-        k4 = f(0.0, add(y, k3, h))
-        return jax.tree.map(
-            lambda y, a, b, c, d: y + h / 6 * (a + 2 * b + 2 * c + d), y, k1, k2, k3, k4
-        )
-
-    def loss(diff):
-        sc, s0 = eqx.combine(diff, static)
-        f = pj.vector_field(sc)
-
-        @jax.checkpoint
-        def segment(y, _):
-            y, _ = jax.lax.scan(
-                lambda y, _: (rk4(f, y, dt), None), y, None, length=save_every
-            )
-            return y, y.q
-
-        _, qs = jax.lax.scan(segment, s0, None, length=steps // save_every)
-        q = jnp.concatenate([s0.q[None], qs])
-        return jnp.mean(q[:, 1:] ** 2)
-
-    return loss
-
-
-def _run(steps: int, mode: str, repeats: int, checkpoints: int | None) -> dict:
+def _run(case: str, steps: int, mode: str, repeats: int) -> dict:
     """One measurement in a fresh interpreter, so ru_maxrss is its own peak."""
     cmd = [
         sys.executable,
         "-m",
         "particlejax.bench.gradients",
         "--worker",
+        "--cases",
+        case,
         "--steps",
         str(steps),
         "--mode",
@@ -152,11 +154,11 @@ def _run(steps: int, mode: str, repeats: int, checkpoints: int | None) -> dict:
         "--repeats",
         str(repeats),
     ]
-    if checkpoints is not None:
-        cmd += ["--checkpoints", str(checkpoints)]
     out = subprocess.run(cmd, capture_output=True, text=True, check=False)
     if out.returncode != 0:
-        raise RuntimeError(f"worker {steps} {mode} failed:\n{out.stderr[-4000:]}")
+        raise RuntimeError(
+            f"worker {case} {steps} {mode} failed:\n{out.stderr[-4000:]}"
+        )
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
@@ -165,75 +167,80 @@ def main(argv: list[str] | None = None) -> int:
     is missed)."""
     p = argparse.ArgumentParser(
         prog="python -m particlejax.bench.gradients",
-        description="peak memory and time of value-and-grad through chain(8) rollouts",
+        description="time and peak memory of value-and-grad through long rollouts",
     )
     p.add_argument("--steps", nargs="+", type=float, default=[1e3, 1e4, 1e5])
+    p.add_argument("--cases", nargs="+", choices=CASES, default=list(CASES))
     p.add_argument("--repeats", type=int, default=3, help="timed runs per mode")
     p.add_argument(
-        "--checkpoints",
-        type=int,
-        default=None,
-        help="RecursiveCheckpointAdjoint checkpoints (default: diffrax's sqrt(2 T))",
+        "--diffrax",
+        action="store_true",
+        help="also the gradient through diffrax.RecursiveCheckpointAdjoint",
     )
     p.add_argument("--out", default=None, help="write the results as JSON here")
     p.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     p.add_argument(
-        "--mode", choices=("forward", "grad", "scan"), help=argparse.SUPPRESS
-    )
-    p.add_argument(
-        "--no-scan",
-        action="store_true",
-        help="skip the reference two-level checkpointed lax.scan gradient",
+        "--mode", choices=("forward", "grad", "diffrax"), help=argparse.SUPPRESS
     )
     args = p.parse_args(argv)
     if args.worker:
-        result = _worker(int(args.steps[0]), args.mode, args.repeats, args.checkpoints)
+        result = _worker(args.cases[0], int(args.steps[0]), args.mode, args.repeats)
         print(json.dumps(result))
         return 0
 
-    rows = []
-    for steps in (int(s) for s in args.steps):
-        fwd = _run(steps, "forward", args.repeats, args.checkpoints)
-        grad = _run(steps, "grad", args.repeats, args.checkpoints)
-        row = {"steps": steps, "forward": fwd, "grad": grad}
-        line = (
-            f"T = {steps:>7}: forward {fwd['seconds']:8.3f} s "
-            f"{fwd['peak_rss_mb']:6.0f} MB rss {fwd['xla_temp_mb']:7.3f} MB xla | "
-            f"grad {grad['seconds']:8.3f} s {grad['peak_rss_mb']:6.0f} MB rss "
-            f"{grad['xla_temp_mb']:7.3f} MB xla | "
-            f"grad/forward {grad['seconds'] / fwd['seconds']:5.2f}"
-        )
-        if not args.no_scan:
-            scan = _run(steps, "scan", args.repeats, args.checkpoints)
-            row["scan"] = scan
-            line += (
-                f" | scan reference {scan['seconds']:7.3f} s "
-                f"{scan['peak_rss_mb']:6.0f} MB rss, "
-                f"{scan['seconds'] / fwd['seconds']:5.2f}x"
+    rows, ok = [], True
+    for case in args.cases:
+        case_rows = []
+        for steps in (int(s) for s in args.steps):
+            fwd = _run(case, steps, "forward", args.repeats)
+            if fwd.get("skipped"):
+                print(f"{case}: skipped (mujoco.mjx does not import)", flush=True)
+                break
+            grad = _run(case, steps, "grad", args.repeats)
+            row = {
+                "case": case,
+                "steps": steps,
+                "forward": fwd,
+                "grad": grad,
+                "ratio": grad["seconds"] / fwd["seconds"],
+            }
+            line = (
+                f"{case:8s} T = {steps:>7}: forward {fwd['seconds']:8.3f} s "
+                f"{fwd['peak_rss_mb']:6.0f} MB | value+grad {grad['seconds']:8.3f} s "
+                f"{grad['peak_rss_mb']:6.0f} MB rss {grad['xla_temp_mb']:7.2f} MB xla "
+                f"| ratio {row['ratio']:5.2f}"
             )
-        rows.append(row)
-        print(line, flush=True)
-    first, last = rows[0]["grad"], rows[-1]["grad"]
-    summary = {
-        "device": first["device"],
-        "rss_ratio_last_first": last["peak_rss_mb"] / first["peak_rss_mb"],
-        "xla_ratio_last_first": last["xla_total_mb"] / first["xla_total_mb"],
-        "time_ratios": [r["grad"]["seconds"] / r["forward"]["seconds"] for r in rows],
-    }
-    memory_ok = summary["rss_ratio_last_first"] <= 3
-    time_ok = all(r <= 5 for r in summary["time_ratios"])
-    summary["targets_met"] = {"memory": memory_ok, "time": time_ok}
-    print(
-        f"peak memory (rss) at T = {rows[-1]['steps']} / T = {rows[0]['steps']}: "
-        f"{summary['rss_ratio_last_first']:.2f}x (target <= 3); XLA buffers: "
-        f"{summary['xla_ratio_last_first']:.2f}x; grad / forward time: "
-        + ", ".join(f"{r:.2f}" for r in summary["time_ratios"])
-        + " (target <= 5)"
-    )
+            if args.diffrax and case != "mjx":
+                ref = _run(case, steps, "diffrax", args.repeats)
+                row["diffrax"] = ref
+                line += (
+                    f" | diffrax adjoint {ref['seconds']:7.3f} s "
+                    f"{ref['peak_rss_mb']:6.0f} MB, "
+                    f"{ref['seconds'] / fwd['seconds']:5.2f}x"
+                )
+            case_rows.append(row)
+            print(line, flush=True)
+        if len(case_rows) > 1 and case != "mjx":
+            memory = (
+                case_rows[-1]["grad"]["peak_rss_mb"]
+                / case_rows[0]["grad"]["peak_rss_mb"]
+            )
+            ratios = [r["ratio"] for r in case_rows]
+            met = memory <= 1.5 and all(r <= 3 for r in ratios)
+            ok = ok and met
+            print(
+                f"{case}: peak RSS at T = {case_rows[-1]['steps']} / T = "
+                f"{case_rows[0]['steps']}: {memory:.2f}x (target <= 1.5); "
+                "value+grad / forward: "
+                + ", ".join(f"{r:.2f}" for r in ratios)
+                + " (target <= 3)",
+                flush=True,
+            )
+        rows += case_rows
     if args.out:
         with open(args.out, "w") as f:
-            json.dump({"rows": rows, "summary": summary}, f, indent=2)
-    return 0 if memory_ok and time_ok else 1
+            json.dump({"rows": rows, "targets_met": ok}, f, indent=2)
+    return 0 if ok else 1
 
 
 if __name__ == "__main__":

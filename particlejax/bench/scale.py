@@ -1,10 +1,16 @@
-"""Scaling benchmark: time per RK4 step (float64, dt = 1e-3) against the number of
+"""Scaling benchmark: time per RK4 step (dt = 1e-3) against the number of
 links of a 2D chain and the size of a cloth, for each multiplier solver, beside a
 plain NumPy chain and MuJoCo's RK4 on the equivalent 2D hinge chain, all in one
 process. Also compile times, CG iterations per solve, the fitted exponent of time
 against N, ensemble throughput and the peak memory of a large cloth rollout.
 
     python -m particlejax.bench --scale [--quick] [--out DIR]
+        [--device auto|cpu|gpu] [--dtype float64|float32]
+
+--device: where the chains, cloths and ensembles run (default auto: a GPU when JAX
+sees one, else the CPU; asking for gpu where there is none runs on the CPU and
+says so); the device is recorded in scale.json. MuJoCo runs on the CPU always.
+--dtype: float64 (default) or float32 (every array of the scenes and states).
 
 Medians over repeats, after compile. MuJoCo (the optional `bench` extra) is
 skipped, with a note, when it is not installed.
@@ -25,13 +31,28 @@ import numpy as np
 DT = 1e-3
 
 
-def _setup():
+def _setup(dtype="float64"):
     import jax
 
-    jax.config.update("jax_enable_x64", True)
+    jax.config.update("jax_enable_x64", dtype == "float64")
     import particlejax as pj
 
     return jax, pj
+
+
+def pick_device(jax, want: str, log):
+    """(the device to run on, a note): a GPU for auto or gpu when JAX has one,
+    else the CPU (for gpu, with a note that says so)."""
+    try:
+        gpus = jax.devices("gpu")
+    except RuntimeError:
+        gpus = []
+    if want in ("auto", "gpu") and gpus:
+        return gpus[0], None
+    note = "no GPU visible to JAX: running on the CPU" if want == "gpu" else None
+    if note:
+        log(note)
+    return jax.devices("cpu")[0], note
 
 
 def _time_rollout(pj, jax, scene, state0, steps, repeats, last=None, **options):
@@ -89,13 +110,9 @@ def cloth(pj, rows, cols, solver):
     return eqx.tree_at(lambda s: s.multipliers, scene, solver), state0
 
 
-def mujoco_chain_step(n: int, steps: int, repeats: int):
-    """Median seconds per RK4 step of MuJoCo on an n-link planar hinge chain of
-    unit point masses and unit links, or None when mujoco is absent."""
-    try:
-        import mujoco
-    except ImportError:
-        return None
+def mujoco_chain_xml(n: int, dt: float = DT) -> str:
+    """MJCF of an n-link planar hinge chain of unit point masses and unit links,
+    MuJoCo's RK4 at the step dt, no contacts: the equivalent of pj.scenes.chain(n)."""
     body = ""
     for _ in range(n):
         body = (
@@ -105,12 +122,21 @@ def mujoco_chain_step(n: int, steps: int, repeats: int):
             + "</body>"
         )
     body = body.replace('<body pos="1 0 0">', '<body pos="0 0 0">', 1)
-    xml = (
-        '<mujoco><option timestep="0.001" integrator="RK4" gravity="0 0 -9.81">'
+    return (
+        f'<mujoco><option timestep="{dt}" integrator="RK4" gravity="0 0 -9.81">'
         '<flag contact="disable"/></option><worldbody>' + body + "</worldbody></mujoco>"
     )
+
+
+def mujoco_chain_step(n: int, steps: int, repeats: int):
+    """Median seconds per RK4 step of MuJoCo on an n-link planar hinge chain of
+    unit point masses and unit links, or None when mujoco is absent."""
     try:
-        model = mujoco.MjModel.from_xml_string(xml)
+        import mujoco
+    except ImportError:
+        return None
+    try:
+        model = mujoco.MjModel.from_xml_string(mujoco_chain_xml(n))
     except Exception:  # e.g. a parser limit at very deep nesting
         return None
     data = mujoco.MjData(model)
@@ -239,7 +265,7 @@ def cloths(jax, pj, quick, repeats, log, sizes=None):
     return rows
 
 
-def ensemble_throughput(jax, pj, quick, repeats, log):
+def ensemble_throughput(jax, pj, quick, repeats, log, device=None):
     import jax.numpy as jnp
 
     b = 128 if quick else 1024
@@ -252,7 +278,14 @@ def ensemble_throughput(jax, pj, quick, repeats, log):
 
     def run():
         return jax.block_until_ready(
-            pj.ensemble(scene, states, steps * DT, DT, save_every=steps).q
+            pj.ensemble(
+                scene,
+                states,
+                steps * DT,
+                DT,
+                save_every=steps,
+                devices=None if device is None else [device],
+            ).q
         )
 
     start = time.perf_counter()
@@ -345,7 +378,7 @@ def chart(results, path):
                 label=name if name in ("NumPy", "MuJoCo") else f"particlejax {name}",
             )
     ax.set_xlabel("links N")
-    ax.set_ylabel("time per RK4 step (us), float64, dt = 1e-3")
+    ax.set_ylabel(f"time per RK4 step (us), {results['dtype']}, dt = 1e-3")
     ax.set_title("2D chain: time per step against size")
     ax.grid(True, which="both", alpha=0.3)
     ax.legend()
@@ -365,6 +398,8 @@ def main(argv: list[str] | None = None) -> int:
         help="directory for scale.json, scale.csv, scale.png",
     )
     parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--device", choices=["auto", "cpu", "gpu"], default="auto")
+    parser.add_argument("--dtype", choices=["float64", "float32"], default="float64")
     parser.add_argument("--cloth-sizes", type=int, nargs="*", default=None)
     parser.add_argument("--cloth-memory-size", type=int, default=100)
     parser.add_argument("--cloth-memory-steps", type=int, default=10_000)
@@ -375,11 +410,28 @@ def main(argv: list[str] | None = None) -> int:
         choices=["chains", "cloths", "ensemble", "memory"],
     )
     args = parser.parse_args([a for a in (argv or []) if a != "--scale"])
-    jax, pj = _setup()
+    jax, pj = _setup(args.dtype)
     os.makedirs(args.out, exist_ok=True)
     log = lambda s: print(s, flush=True)
-    log(f"devices: {jax.devices()}")
-    results = {"dt": DT, "dtype": "float64", "method": "RK4"}
+    device, note = pick_device(jax, args.device, log)
+    log(f"device: {device} ({device.device_kind}), {args.dtype}")
+    results = {
+        "dt": DT,
+        "dtype": args.dtype,
+        "method": "RK4",
+        "device": str(device),
+        "device_kind": device.device_kind,
+        "platform": device.platform,
+        "device_note": note,
+    }
+    # A chosen device holds the ensemble; auto keeps every device of the backend.
+    args.device_obj = None if args.device == "auto" else device
+    with jax.default_device(device):
+        _sections(jax, pj, args, results, log)
+    return 0
+
+
+def _sections(jax, pj, args, results, log):
     if "chains" not in args.skip:
         results["chains"] = chains(jax, pj, args.quick, args.repeats, log)
         ns = [r["N"] for r in results["chains"]]
@@ -399,7 +451,7 @@ def main(argv: list[str] | None = None) -> int:
         )
     if "ensemble" not in args.skip:
         results["ensemble"] = ensemble_throughput(
-            jax, pj, args.quick, args.repeats, log
+            jax, pj, args.quick, args.repeats, log, device=args.device_obj
         )
     if "memory" not in args.skip and not args.quick:
         results["cloth_memory"] = cloth_memory(
@@ -416,7 +468,6 @@ def main(argv: list[str] | None = None) -> int:
                     ",".join("" if r.get(k) is None else str(r.get(k)) for k in keys)
                     + "\n"
                 )
-    return 0
 
 
 if __name__ == "__main__":

@@ -1,0 +1,159 @@
+"""The fixed-step loop (`particlejax.integrate._fixed_steps`): the same rows and
+status as diffrax's general loop bit for bit (the reference: diffrax.diffeqsolve,
+which an explicit adjoint= selects), gradients equal to central differences, and
+reverse-mode memory that grows with sqrt(steps), not with steps."""
+
+import diffrax
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import particlejax as pj
+
+DIFFRAX = diffrax.RecursiveCheckpointAdjoint()
+
+
+def assert_same(a, b):
+    for f in ("t", "q", "v"):
+        x, y = np.asarray(getattr(a, f)), np.asarray(getattr(b, f))
+        assert x.dtype == y.dtype and x.shape == y.shape, f
+        np.testing.assert_array_equal(x, y, err_msg=f)
+    for f in ("code", "t", "steps"):
+        x, y = getattr(a.status, f), getattr(b.status, f)
+        assert x.dtype == y.dtype, f
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y), err_msg=f)
+
+
+def stiff_spring():
+    """A spring that RK4 at dt = 1e-2 blows up within a few steps."""
+    scene, state0 = pj.scenes.spring(stretch=0.1)
+    return eqx.tree_at(
+        lambda s: s.forces[0].ks, scene, scene.forces[0].ks * 1e6
+    ), state0
+
+
+CASES = {
+    "rk4 rows that do not divide the steps": (
+        lambda: pj.scenes.chain(4),
+        0.05,
+        1e-3,
+        dict(save_every=7),
+    ),
+    "max_steps before t1": (
+        lambda: pj.scenes.chain(4),
+        0.05,
+        1e-3,
+        dict(save_every=4, max_steps=30),
+    ),
+    "midpoint in blocks (a segment longer than SEGMENT_STEPS)": (
+        lambda: pj.scenes.chain(2),
+        0.3,
+        1e-3,
+        dict(save_every=150, solver=diffrax.Midpoint()),
+    ),
+    "blow-up mid-segment": (stiff_spring, 2.0, 1e-2, dict(save_every=3)),
+    "blow-up on a saved row": (stiff_spring, 2.0, 1e-2, dict(save_every=8)),
+}
+
+
+@pytest.mark.parametrize("case", CASES, ids=list(CASES))
+def test_fixed_steps_equal_diffrax_bit_for_bit(case):
+    make, t1, dt, options = CASES[case]
+    scene, state0 = make()
+    lean = pj.simulate(scene, state0, t1, dt, throw=False, **options)
+    ref = pj.simulate(scene, state0, t1, dt, throw=False, adjoint=DIFFRAX, **options)
+    assert_same(lean, ref)
+
+
+def test_fixed_steps_run_without_diffrax_while_loop():
+    """The default fixed-step rollout is scans, not diffrax's checkpointed while."""
+    scene, state0 = pj.scenes.chain(2)
+    run = lambda s: pj.simulate(scene, s, 0.01, 1e-3, save_every=5).q
+    text = str(jax.make_jaxpr(run)(state0))
+    assert "scan[" in text and "while[" not in text
+
+
+def test_semi_implicit_euler_equals_diffrax():
+    scene, state0 = pj.scenes.spring(stretch=0.1)
+    scene = eqx.tree_at(
+        lambda s: s.forces[0].kd, scene, jnp.zeros_like(scene.forces[0].kd)
+    )
+    solver = diffrax.SemiImplicitEuler()
+    lean = pj.simulate(scene, state0, 0.1, 1e-3, save_every=9, solver=solver)
+    ref = pj.simulate(
+        scene, state0, 0.1, 1e-3, save_every=9, solver=solver, adjoint=DIFFRAX
+    )
+    assert_same(lean, ref)
+
+
+@pytest.mark.parametrize(
+    "solver", [pj.RK4(), diffrax.Midpoint()], ids=["RK4", "Midpoint"]
+)
+def test_gradient_through_blocks_matches_central_differences(solver):
+    """Tridiagonal multipliers, 300 steps in two saved segments of 150 (each split
+    into blocks): d loss / d (gravity, rod lengths, start velocities)."""
+    scene, state0 = pj.scenes.chain(3, multipliers=pj.Tridiagonal())
+    state0 = pj.State(state0.q, 0.3 * jnp.ones_like(state0.q).at[0].set(0.0))
+
+    def loss(g, v):
+        sc = eqx.tree_at(lambda s: s.forces[0].g, scene, g)
+        traj = pj.simulate(
+            sc, pj.State(state0.q, v), 0.3, 1e-3, save_every=150, solver=solver
+        )
+        return jnp.sum(traj.q[:, 1:] ** 2) + jnp.sum(traj.v[-1] * traj.q[-1])
+
+    g0, v0 = scene.forces[0].g, state0.v
+    grads = jax.jit(jax.grad(loss, argnums=(0, 1)))(g0, v0)
+    f = jax.jit(loss)
+    h = 1e-6
+    for k in range(2):
+        e = jnp.zeros(2).at[k].set(h)
+        fd = (f(g0 + e, v0) - f(g0 - e, v0)) / (2 * h)
+        assert abs(float(grads[0][k] - fd)) <= 1e-6 * max(1.0, abs(float(fd)))
+    e = jnp.zeros_like(v0).at[2, 1].set(h)
+    fd = (f(g0, v0 + e) - f(g0, v0 - e)) / (2 * h)
+    assert abs(float(grads[1][2, 1] - fd)) <= 1e-6 * max(1.0, abs(float(fd)))
+    # And the same as diffrax's own adjoint.
+    ref = jax.grad(
+        lambda g: pj.simulate(
+            eqx.tree_at(lambda s: s.forces[0].g, scene, g),
+            pj.State(state0.q, v0),
+            0.3,
+            1e-3,
+            save_every=150,
+            solver=solver,
+            adjoint=DIFFRAX,
+        ).q[-1, -1, 0]
+    )(g0)
+    ours = jax.grad(
+        lambda g: pj.simulate(
+            eqx.tree_at(lambda s: s.forces[0].g, scene, g),
+            pj.State(state0.q, v0),
+            0.3,
+            1e-3,
+            save_every=150,
+            solver=solver,
+        ).q[-1, -1, 0]
+    )(g0)
+    np.testing.assert_allclose(ours, ref, rtol=1e-10, atol=1e-14)
+
+
+def test_reverse_memory_grows_slower_than_the_steps():
+    """XLA's temporary buffers of value-and-grad: 16x the steps (same saved rows)
+    cost less than 5x the memory (sqrt: 4x), where storing every step is 16x."""
+    scene, state0 = pj.scenes.chain(2)
+
+    def temp(steps):
+        loss = lambda v: jnp.sum(
+            pj.simulate(
+                scene, pj.State(state0.q, v), steps * 1e-3, 1e-3, save_every=steps // 4
+            ).q
+            ** 2
+        )
+        compiled = jax.jit(jax.value_and_grad(loss)).lower(state0.v).compile()
+        return compiled.memory_analysis().temp_size_in_bytes
+
+    small, large = temp(400), temp(6400)
+    assert large < 5 * small, (small, large)
