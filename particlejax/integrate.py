@@ -329,7 +329,7 @@ def _lean_solvers():
 # segments longer than this many steps, blocks of about its square root once more,
 # so the memory of a gradient grows with the saved rows and sqrt(save_every), not
 # with the number of steps.
-SEGMENT_STEPS = 128
+SEGMENT_STEPS = 16
 
 
 def _scan_steps(step, carry, t0s, t1s):
@@ -683,8 +683,13 @@ def simulate(
     ts[-1]); `diffrax.PIDController(rtol, atol)` with `diffrax.Tsit5()` adapts.
     max_steps: step cap; default: the number of fixed steps, or 100,000 adaptive.
     progress: show a tqdm progress bar (diffrax.TqdmProgressMeter).
-    adjoint: diffrax adjoint for reverse mode; default checkpointed recursion
-    (diffrax.RecursiveCheckpointAdjoint), which bounds memory.
+    adjoint: diffrax adjoint for reverse mode. Default: fixed steps of pj.RK4,
+    diffrax.Euler, SemiImplicitEuler or an explicit Runge-Kutta run as a lax.scan
+    over segments of save_every steps, each recomputed once in reverse mode (long
+    segments in blocks of ~sqrt(save_every) steps), so memory grows with the saved
+    rows, not the steps; anything else, or an adjoint given here, goes through
+    diffrax.diffeqsolve (default diffrax.RecursiveCheckpointAdjoint). Both give
+    the same rows bit for bit.
     manifold_tol: the |C| and |J v| above which state0 is refused; default
     MANIFOLD_RTOL (1e-3) of the positions' extent and of the speed scale, so the
     last state of a run (`trajectory.state(-1)`) is a legal start while a state

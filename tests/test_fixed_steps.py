@@ -93,51 +93,31 @@ def test_semi_implicit_euler_equals_diffrax():
 )
 def test_gradient_through_blocks_matches_central_differences(solver):
     """Tridiagonal multipliers, 300 steps in two saved segments of 150 (each split
-    into blocks): d loss / d (gravity, rod lengths, start velocities)."""
-    scene, state0 = pj.scenes.chain(3, multipliers=pj.Tridiagonal())
-    state0 = pj.State(state0.q, 0.3 * jnp.ones_like(state0.q).at[0].set(0.0))
+    into blocks): d loss / d (gravity, Baumgarte gain ks) against central
+    differences, and d loss / d gravity against diffrax's own adjoint."""
+    scene, state0 = pj.scenes.chain(3, angle=1.0, multipliers=pj.Tridiagonal())
 
-    def loss(g, v):
-        sc = eqx.tree_at(lambda s: s.forces[0].g, scene, g)
+    def loss(p, adjoint=None):
+        g, ks = p
+        sc = eqx.tree_at(lambda s: (s.forces[0].g, s.feedback.ks), scene, (g, ks))
         traj = pj.simulate(
-            sc, pj.State(state0.q, v), 0.3, 1e-3, save_every=150, solver=solver
+            sc, state0, 0.3, 1e-3, save_every=150, solver=solver, adjoint=adjoint
         )
         return jnp.sum(traj.q[:, 1:] ** 2) + jnp.sum(traj.v[-1] * traj.q[-1])
 
-    g0, v0 = scene.forces[0].g, state0.v
-    grads = jax.jit(jax.grad(loss, argnums=(0, 1)))(g0, v0)
+    p0 = (scene.forces[0].g, jnp.asarray(scene.feedback.ks))
+    grad = jax.jit(jax.grad(loss))(p0)
     f = jax.jit(loss)
-    h = 1e-6
     for k in range(2):
+        h = 1e-6 * max(1.0, abs(float(p0[0][k])))
         e = jnp.zeros(2).at[k].set(h)
-        fd = (f(g0 + e, v0) - f(g0 - e, v0)) / (2 * h)
-        assert abs(float(grads[0][k] - fd)) <= 1e-6 * max(1.0, abs(float(fd)))
-    e = jnp.zeros_like(v0).at[2, 1].set(h)
-    fd = (f(g0, v0 + e) - f(g0, v0 - e)) / (2 * h)
-    assert abs(float(grads[1][2, 1] - fd)) <= 1e-6 * max(1.0, abs(float(fd)))
-    # And the same as diffrax's own adjoint.
-    ref = jax.grad(
-        lambda g: pj.simulate(
-            eqx.tree_at(lambda s: s.forces[0].g, scene, g),
-            pj.State(state0.q, v0),
-            0.3,
-            1e-3,
-            save_every=150,
-            solver=solver,
-            adjoint=DIFFRAX,
-        ).q[-1, -1, 0]
-    )(g0)
-    ours = jax.grad(
-        lambda g: pj.simulate(
-            eqx.tree_at(lambda s: s.forces[0].g, scene, g),
-            pj.State(state0.q, v0),
-            0.3,
-            1e-3,
-            save_every=150,
-            solver=solver,
-        ).q[-1, -1, 0]
-    )(g0)
-    np.testing.assert_allclose(ours, ref, rtol=1e-10, atol=1e-14)
+        fd = (f((p0[0] + e, p0[1])) - f((p0[0] - e, p0[1]))) / (2 * h)
+        assert abs(float(grad[0][k] - fd)) <= 1e-6 * max(1.0, abs(float(fd)))
+    h = 1e-6 * float(p0[1])
+    fd = (f((p0[0], p0[1] + h)) - f((p0[0], p0[1] - h))) / (2 * h)
+    assert abs(float(grad[1] - fd)) <= 1e-6 * max(1.0, abs(float(fd)))
+    ref = jax.grad(lambda p: loss(p, DIFFRAX))(p0)
+    np.testing.assert_allclose(grad[0], ref[0], rtol=1e-10, atol=1e-14)
 
 
 def test_reverse_memory_grows_slower_than_the_steps():
