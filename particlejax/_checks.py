@@ -88,7 +88,8 @@ def _concrete_array(x, dtype):
     a constructor inside jax.jit stays a value, not a traced constant): indices
     and parameters that are known stay known, for the checks and for the
     multiplier system's structure."""
-    if isinstance(x, jax.core.Tracer):
+    if any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree.leaves(x)):
+        # Traced, or a list holding a traced entry ([0.0, -g] under jax.grad).
         return jnp.asarray(x, dtype=dtype)
     if isinstance(x, jax.Array) and x.dtype == dtype:
         with jax.ensure_compile_time_eval():  # as it is (a weak type made strong)

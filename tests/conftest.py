@@ -9,3 +9,43 @@ import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_dtype_promotion", "strict")
+
+
+# The slowest tests (over ~20 s each on this 2-core machine, measured with
+# `pytest -q --durations=40`): deselected from the README's test command by the
+# `slow` marker and run by .ci/run right after it (`pytest -q -m slow`). The small
+# notebook runs are here too: .ci/run runs every notebook at full size as well.
+SLOW = (
+    "test_notebooks.py::test_notebook_runs",
+    "test_entry_points.py::test_every_scene_and_solver_traces_and_agrees",
+    "test_io_kill.py::test_killed_writers_resume_to_one_run",
+    "test_gradients.py::test_gradients_match_central_differences_and_float32",
+    "test_fit.py::test_multiple_shooting_recovers_a_chaotic_double_pendulum",
+    "test_fit.py::test_forward_mode_equals_reverse_mode_and_finite_differences",
+    "test_fit.py::test_the_fit_takes_the_same_steps_in_either_mode",
+    "test_fit.py::test_levenberg_marquardt_needs_far_fewer_iterations_than_lbfgs",
+    "test_fit.py::test_float32_fit_in_a_fresh_process",
+    "test_fit.py::test_default_choice_by_unknowns_and_what_it_reports",
+    "test_fixed_steps.py::test_gradient_through_blocks_matches_central_differences",
+    "test_fixed_steps.py::test_reverse_memory_grows_slower_than_the_steps",
+    "test_implicit.py::test_save_every_ensemble_and_float32",
+    "test_implicit.py::test_gradients_match_central_differences",
+    "test_large_steps.py::test_rattle_gradients_match_central_differences",
+    "test_large_steps.py::test_rattle_blow_up_is_reported_not_a_nan_gradient",
+    "test_large_steps.py::test_cloth_at_frame_rate_fast_projection_holds_where_rk4",
+    "test_distributed.py::test_a_blow_up_raises_the_same_error_in_every_process",
+    "test_properties.py::test_moving_the_whole_scene_moves_the_result",
+    "test_driven.py::test_gradient_wrt_hoop_speed_matches_finite_differences",
+    "test_driven.py::test_drive_work_balances_energy_tether_and_hoop",
+    "test_io.py::test_streamed_rollout_is_simulate_for_any_whole_t1",
+    "test_reliability.py::test_empty_constraint_blocks_at_every_rollout_entry_point",
+)
+
+
+def pytest_collection_modifyitems(config, items):
+    import pytest
+
+    for item in items:
+        name = item.nodeid.split("/")[-1]
+        if name.startswith(SLOW):
+            item.add_marker(pytest.mark.slow)

@@ -492,7 +492,8 @@ def test_the_summary_accounts_for_the_wall_time(tmp_path, capsys):
     )
     assert match, summary
     wall, *parts = map(float, match.groups())
-    assert sum(parts) == pytest.approx(wall, abs=0.03)
+    # wall is printed to 0.1 s (+-0.05), each of the six parts to 0.01 s.
+    assert sum(parts) == pytest.approx(wall, abs=0.05 + 6 * 0.005 + 1e-9)
     assert all(p >= 0 for p in parts[:-1]) and abs(parts[-1]) < 0.5 * wall
 
 
