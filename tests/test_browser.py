@@ -2,6 +2,7 @@
 headless Chromium driven by playwright. Without a browser these tests fail, saying
 how to install one (CI installs it: .ci/run)."""
 
+import base64
 import time
 
 import numpy as np
@@ -41,14 +42,19 @@ def watch(page):
 
 
 def pixels(page, selector):
-    """The canvas' RGB pixels, shape (h, w, 3)."""
+    """The canvas' RGB pixels, shape (h, w, 3). (They cross from the page as
+    base64 bytes: a JSON list of a million numbers takes seconds.)"""
     data, w, h = page.evaluate(
         """s => { const c = document.querySelector(s);
         const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;
-        return [Array.from(d), c.width, c.height]; }""",
+        let text = '';
+        for (let k = 0; k < d.length; k += 0x8000)
+          text += String.fromCharCode.apply(null, d.subarray(k, k + 0x8000));
+        return [btoa(text), c.width, c.height]; }""",
         selector,
     )
-    return np.asarray(data, dtype=int).reshape(h, w, 4)[..., :3]
+    rgba = np.frombuffer(base64.b64decode(data), dtype=np.uint8)
+    return rgba.reshape(h, w, 4)[..., :3].astype(int)
 
 
 def to_pixels(geometry, q, view, width):
