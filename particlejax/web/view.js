@@ -8,7 +8,7 @@ function pjView({ model, el }) {
   const d = geom.d;
   const view = geom.view.slice();
   let q = pjFloats(model.get("q0"));
-  let drawn = null, held = null, orbit = null, pending = null, frameRate = 0;
+  let drawn = null, held = null, orbit = null, pending = null, frameRate = 0, received = 0;
   const arrivals = [];
   const add = (tag, attrs, parent) => {
     const e = document.createElement(tag);
@@ -68,6 +68,7 @@ function pjView({ model, el }) {
     q = new Float32Array(
       b instanceof ArrayBuffer ? b.slice(0) : b.buffer.slice(b.byteOffset, b.byteOffset + b.byteLength),
     );
+    received += 1;
     const now = performance.now();
     arrivals.push(now);
     while (arrivals.length && arrivals[0] < now - 1000) arrivals.shift();
@@ -143,6 +144,13 @@ function pjView({ model, el }) {
   canvas.addEventListener("pointercancel", up);
   draw();
   model.send({ type: "hello" });
-  el.pj = { get view() { return view.slice(); }, get frameRate() { return frameRate; }, geometry: geom, get q() { return q; } };
+  el.pj = { get view() { return view.slice(); }, get frameRate() { return frameRate; }, get received() { return received; }, geometry: geom, get q() { return q; },
+    // where particle i is drawn, in the page's CSS pixels (drawn.p at last draw)
+    at(i) {
+      const r = canvas.getBoundingClientRect(), k = canvas.clientWidth / canvas.width;
+      return [r.left + canvas.clientLeft + k * drawn.px.x(drawn.p[2 * i]),
+              r.top + canvas.clientTop + k * drawn.px.y(drawn.p[2 * i + 1])];
+    },
+  };
   return () => up();
 }
