@@ -39,9 +39,12 @@ from .scene import Scene
 from .state import State
 
 IN_FLIGHT = 2  # frames sent and not yet drawn before the stepping waits
-# The kernel reads the browser's acknowledgements only between cells: while a cell
-# runs, a page that has answered before is taken to be drawing, and the stepping
-# goes on after waiting this long (a page never seen gets nothing more).
+# A kernel may read the browser's acknowledgements only between cells (ipykernel
+# 6 does): while a cell runs (IPython's pre_execute and post_execute events say
+# when), a page that has answered before is taken to be drawing, and the stepping
+# goes on after waiting this long. With the kernel idle, unanswered frames mean
+# that nobody draws them (the page closed, the output cleared): it waits, as it
+# does for a page never seen.
 STALL_S = 0.5
 DRAG_HZ = 2.0  # the drag spring's frequency on the whole scene's mass, at most
 
@@ -139,6 +142,15 @@ def _advance(live: Scene, scene: Scene, solver, y: State, t0, dt, steps):
     e = _energy(scene, y, t)
     ok = ok & jnp.all(jnp.isfinite(y.q)) & jnp.all(jnp.isfinite(y.v))
     return y, t, c, e, ok
+
+
+def _ipython():
+    """The IPython shell this runs in (a notebook's kernel), or None."""
+    try:
+        from IPython import get_ipython
+    except ImportError:
+        return None
+    return get_ipython()
 
 
 @functools.cache
@@ -303,9 +315,24 @@ class _Core:
         self.wake = threading.Condition(self.lock)
         self.running = False
         self.in_flight = 0
+        self.sent: dict[int, float] = {}  # frame -> when it was sent
+        self.latency: float | None = None  # send to acknowledgement, seconds
         self.seen = False  # a page has said hello
+        self.busy = False  # a cell is running (its acknowledgements queue unread)
         self.stopped = False
         self.thread: threading.Thread | None = None
+        self.shell = _ipython()
+        if self.shell is not None:
+            self.shell.events.register("pre_execute", self._cell_starts)
+            self.shell.events.register("post_execute", self._cell_ends)
+
+    def _cell_starts(self):
+        self.busy = True
+
+    def _cell_ends(self):
+        with self.lock:
+            self.busy = False
+            self.wake.notify_all()
 
     # -- what the browser and the Python methods ask for ---------------------------
 
@@ -326,6 +353,14 @@ class _Core:
         if kind == "ack":
             with self.lock:
                 self.in_flight = max(0, self.in_flight - 1)
+                sent = self.sent.pop(msg.get("frame"), None)
+                if sent is not None:  # a moving average of the round trip
+                    rtt = time.perf_counter() - sent
+                    self.latency = (
+                        rtt
+                        if self.latency is None
+                        else (0.8 * self.latency + 0.2 * rtt)
+                    )
                 self.wake.notify_all()
         elif kind == "hello":  # a (new) page: nothing of ours is in flight there
             with self.lock:
@@ -371,6 +406,14 @@ class _Core:
         with self.lock:
             self.stopped, self.running = True, False
             self.wake.notify_all()
+        if self.shell is not None:
+            for event, f in (
+                ("pre_execute", self._cell_starts),
+                ("post_execute", self._cell_ends),
+            ):
+                if f in self.shell.events.callbacks[event]:
+                    self.shell.events.unregister(event, f)
+            self.shell = None
         if self.thread is not None and self.thread is not threading.current_thread():
             self.thread.join(timeout=10)
 
@@ -540,6 +583,9 @@ class _Core:
                 else list(map(float, self.target)),
             }
             self.in_flight += 1
+            self.sent[self.frames] = time.perf_counter()
+            while len(self.sent) > 64:  # frames never acknowledged
+                del self.sent[next(iter(self.sent))]
         self.widget.send(message, [q.tobytes()])
 
     def loop(self):
@@ -554,8 +600,9 @@ class _Core:
                     deadline = time.perf_counter()
                     if not self.running:
                         waited = deadline
-                    elif self.seen and deadline - waited > STALL_S:
+                    elif self.seen and self.busy and deadline - waited > STALL_S:
                         self.in_flight = 0  # a busy kernel: its acks are queued
+                        waited = deadline
                 if self.stopped:
                     return
             try:

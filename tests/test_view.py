@@ -93,28 +93,51 @@ def test_a_blow_up_says_when_and_what_to_try(chain):
         w.step(20)
 
 
-def test_the_thread_waits_for_a_page_and_goes_on_when_the_kernel_is_busy(chain):
-    """Unwatched, the view computes the frames it may have in flight and waits; once
-    a page has answered, unanswered frames (the kernel reads acknowledgements only
-    between cells) hold it up for STALL_S at most."""
+def test_the_thread_waits_for_a_page_and_goes_on_while_a_cell_runs(chain, monkeypatch):
+    """Unwatched, the view computes the frames it may have in flight and waits. Once
+    a page has answered, unanswered frames hold it up for STALL_S at most while a
+    cell runs (a kernel may read acknowledgements only between cells), and for
+    good while the kernel is idle (the page closed: nobody draws them)."""
     import time
 
+    from IPython.core.interactiveshell import InteractiveShell
+
     scene, s0 = chain
-    w = pj.view(scene, s0, play=True)  # no page: nobody acknowledges
+    monkeypatch.setattr(view_module, "STALL_S", 0.1)  # (0.5 s: a slower test)
+    shell = InteractiveShell.instance()  # what get_ipython() returns in a kernel
     try:
-        time.sleep(1.5)
-        alone = w.frames
-        assert alone <= 1 + view_module.IN_FLIGHT
-        w._core.handle({"type": "hello"})  # a page appeared, then went quiet
-        time.sleep(2.0)
-        assert w.frames >= alone + 4
-        w.pause()
-        time.sleep(0.3)
-        paused = w.frames
-        time.sleep(0.7)
-        assert w.frames == paused
+        w = pj.view(scene, s0, play=True)  # no page: nobody acknowledges
+        try:
+            time.sleep(1.0)
+            alone = w.frames
+            assert alone <= 1 + view_module.IN_FLIGHT
+            w._core.handle({"type": "hello"})  # a page appeared, then went quiet
+            time.sleep(1.0)  # the kernel idle: the page would have answered
+            quiet = w.frames
+            assert quiet <= alone + view_module.IN_FLIGHT
+            start = time.perf_counter()
+            shell.run_cell("import time; time.sleep(1.0)")  # a cell runs
+            assert time.perf_counter() - start < 1.5  # nothing waits for the view
+            assert w.frames >= quiet + 3
+            time.sleep(0.5)  # the cell over, the page still silent: it waits again
+            after = w.frames
+            time.sleep(0.5)
+            assert w.frames <= after + view_module.IN_FLIGHT
+            w._core.handle({"type": "hello"})
+            w.pause()
+            time.sleep(0.3)
+            paused = w.frames
+            time.sleep(0.5)
+            assert w.frames == paused
+        finally:
+            w.close()
+        for event in ("pre_execute", "post_execute"):  # close() unregisters
+            assert all(
+                getattr(f, "__self__", None) is not w._core
+                for f in shell.events.callbacks[event]
+            )
     finally:
-        w.close()
+        InteractiveShell.clear_instance()
 
 
 def test_drag_by_a_moving_pin(chain):

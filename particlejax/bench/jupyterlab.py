@@ -72,6 +72,8 @@ def _pj_probe(w):
         "values": c.values,
         "g": numpy.asarray(w.scene.forces[0].g).tolist(),
         "thread": c.thread is not None and c.thread.is_alive(),
+        "clock": __import__("time").perf_counter(),
+        "latency": getattr(c, "latency", None),
     })
 """
 
@@ -296,7 +298,7 @@ def explore(page, kernel, live_cell, results, screenshot):
     )
     # The cloth swings: press where the page drew it last, as a user would, and
     # try again when it moved away between that frame and the press.
-    for attempt in range(1, 9):
+    for attempt in range(1, 9):  # noqa: B007 (reported below)
         start = np.asarray(
             page.evaluate(f"el => el.pj.at({i})", widget.element_handle())
         )
@@ -439,6 +441,26 @@ def explore(page, kernel, live_cell, results, screenshot):
     )
 
 
+def leave(page, kernel, results):
+    """Play, then close the page: with nobody watching, the kernel must stop
+    stepping (after the frames it may have in flight)."""
+    page.locator(".pj-play").click()
+    page.wait_for_timeout(1000)
+    playing = kernel.probe()
+    page.goto("about:blank")
+    time.sleep(2.0)
+    a = kernel.probe()
+    time.sleep(3.0)
+    b = kernel.probe()
+    rate = (b["frames"] - a["frames"]) / (b["clock"] - a["clock"])
+    check(
+        playing["running"] and rate < 0.5,
+        f"with the page closed the kernel stops stepping ({rate:.1f} frames / s "
+        f"3 s after; running = {b['running']})",
+        results,
+    )
+
+
 def main(argv=None, prog="python -m particlejax.bench.jupyterlab") -> int:
     parser = argparse.ArgumentParser(prog=prog, description=__doc__.split("\n\n")[0])
     parser.add_argument("--notebook", default="tour", choices=["tour", "constraints"])
@@ -501,6 +523,7 @@ def main(argv=None, prog="python -m particlejax.bench.jupyterlab") -> int:
             kernel = Kernel(folder / "runtime" / f"kernel-{kernel_id}.json")
             explore(page, kernel, live_cell, results, args.screenshot)
             check(not errors, f"no uncaught errors in the page ({errors[:3]})", results)
+            leave(page, kernel, results)
     except Failed as e:
         check(False, str(e), results)
     finally:

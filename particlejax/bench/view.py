@@ -67,6 +67,7 @@ def measure(name, make, dt, make_solver, seconds, context):
         delivered = (w.frames - frames) / wall
         simulated = (w.t - t0) / wall
         status = w.status
+        latency = w._core.latency
         page.close()
     finally:
         w.close()
@@ -81,6 +82,7 @@ def measure(name, make, dt, make_solver, seconds, context):
         "frame_compute_ms": round(1e3 * compute, 2),
         "fps_delivered": round(delivered, 1),
         "simulated_per_wall_s": round(simulated, 3),
+        "ack_ms": None if latency is None else round(1e3 * latency, 1),
         "status": status,
     }
 
