@@ -342,7 +342,7 @@ def explore(page, kernel, live_cell, results, screenshot):
                 break
         if screenshot:  # held, the dashed line to the pointer drawn
             widget.evaluate("el => el.scrollIntoView({ block: 'center' })")
-            page.screenshot(path=screenshot)
+            page.screenshot(path=screenshot, clip=_clip(page, cells.nth(live_cell)))
             print(f"wrote {screenshot}", flush=True)
         # (The drag spring holds the particle short of the pointer, against its
         # weight and the cloth's pull: the gap shrinks, it does not close.)
@@ -461,10 +461,25 @@ def leave(page, kernel, results):
     )
 
 
+def _clip(page, cell):
+    """The region of the page from the cell's code to the bottom of its widget,
+    with JupyterLab's bars above it."""
+    return page.evaluate(
+        """c => { const a = c.getBoundingClientRect();
+        const w = c.querySelector('.pj-view').getBoundingClientRect();
+        const top = Math.max(0, a.top - 4);
+        return { x: Math.max(0, a.left - 4), y: top, width: a.width + 8,
+                 height: w.bottom + 8 - top }; }""",
+        cell.element_handle(),
+    )
+
+
 def main(argv=None, prog="python -m particlejax.bench.jupyterlab") -> int:
     parser = argparse.ArgumentParser(prog=prog, description=__doc__.split("\n\n")[0])
     parser.add_argument("--notebook", default="tour", choices=["tour", "constraints"])
-    parser.add_argument("--screenshot", default=None, help="a PNG of the page")
+    parser.add_argument(
+        "--screenshot", default=None, help="a PNG of the live cell, dragged"
+    )
     parser.add_argument("--out", default=None, help="the checks as JSON")
     parser.add_argument(
         "--keep", action="store_true", help="keep the temporary folder (its log)"
