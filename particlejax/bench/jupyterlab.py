@@ -19,6 +19,9 @@ widget to draw, and then:
   must not wait for the stepping, and the view must keep delivering frames
   while a cell runs;
 - clicks pause: the kernel must stop stepping;
+- (3D) drags empty space: the camera turns;
+- runs the live cell again (the old view must stop stepping) and closes the
+  page (the new one must stop too);
 - reports the frames per second JupyterLab's page received, and takes a
   screenshot.
 
@@ -362,6 +365,21 @@ def explore(page, kernel, live_cell, results, screenshot):
     page.wait_for_timeout(300)
     check(kernel.probe()["grabbed"] is None, "releasing lets go", results)
 
+    # -- drag empty space: the camera turns (3D) ------------------------------------
+    if geometry["d"] == 3:
+        corner = np.array([m["x"] + 12 * m["k"], m["y"] + 12 * m["k"]])
+        page.mouse.move(*corner)
+        page.mouse.down()
+        page.mouse.move(*(corner + [80.0, 30.0]), steps=5)
+        page.mouse.up()
+        turned = page.evaluate("el => el.pj.view", widget.element_handle())
+        check(
+            abs(turned[0] - view[0]) > 20 and kernel.probe()["grabbed"] is None,
+            f"dragging empty space turns the camera (azimuth {view[0]:.0f} -> "
+            f"{turned[0]:.0f} degrees), grabbing nothing",
+            results,
+        )
+
     # -- the gravity slider to its low end (-2 times g) ---------------------------
     slider = widget.locator(".pj-param[name=gravity]")
     slider.scroll_into_view_if_needed()
@@ -441,10 +459,33 @@ def explore(page, kernel, live_cell, results, screenshot):
     )
 
 
+def rerun(page, kernel, live_cell, results):
+    """Run the live cell again: the old view's output is replaced, and its thread
+    must stop stepping (nobody draws it) while the new one plays."""
+    kernel.run("_pj_old = live")
+    run_cell(page, live_cell)
+    widget = page.locator(".jp-Notebook .jp-Cell").nth(live_cell).locator(".pj-view")
+    widget.wait_for(timeout=60_000)
+    time.sleep(2.0)
+    code = (
+        "import time as _t; _a = (_pj_old.frames, live.frames); _t.sleep(3.0); "
+        "print(_pj_old.frames - _a[0], live.frames - _a[1])"
+    )
+    old, new = (int(x) for x in kernel.run(code).split())
+    check(
+        old == 0 and new > 10,
+        f"running the live cell again: the old view stops stepping ({old} frames in "
+        f"3 s), the new one plays ({new})",
+        results,
+    )
+
+
 def leave(page, kernel, results):
     """Play, then close the page: with nobody watching, the kernel must stop
     stepping (after the frames it may have in flight)."""
-    page.locator(".pj-play").click()
+    play = page.locator(".pj-play")
+    if play.inner_text() == "play":
+        play.click()
     page.wait_for_timeout(1000)
     playing = kernel.probe()
     page.goto("about:blank")
@@ -538,6 +579,7 @@ def main(argv=None, prog="python -m particlejax.bench.jupyterlab") -> int:
             kernel = Kernel(folder / "runtime" / f"kernel-{kernel_id}.json")
             explore(page, kernel, live_cell, results, args.screenshot)
             check(not errors, f"no uncaught errors in the page ({errors[:3]})", results)
+            rerun(page, kernel, live_cell, results)
             leave(page, kernel, results)
     except Failed as e:
         check(False, str(e), results)
