@@ -33,6 +33,26 @@ def test_without_a_browser_the_message_says_how_to_install_one(monkeypatch, tmp_
         browser.chromium()
 
 
+def test_the_jupyterlab_check_without_jupyterlab_says_so(monkeypatch, capsys, tmp_path):
+    """particlejax.bench.jupyterlab (the live view in a real JupyterLab, run by
+    hand: README) skips with a message where jupyterlab is not installed; its
+    notebook copy gets the timing cells right after the live view's."""
+    import sys
+
+    import nbformat
+
+    from particlejax.bench import jupyterlab
+
+    monkeypatch.setitem(sys.modules, "jupyterlab", None)  # import fails
+    assert jupyterlab.main([]) == 0
+    assert "skipped: jupyterlab is not installed" in capsys.readouterr().out
+    path, live = jupyterlab.prepare("tour", tmp_path)
+    cells = nbformat.read(path, as_version=4).cells
+    assert "pj.view(" in cells[live].source
+    assert cells[live + 1].source == jupyterlab.TIMER
+    assert all(not c.get("outputs") for c in cells)
+
+
 def watch(page):
     """Console errors and uncaught exceptions of a page, as they come."""
     errors = []

@@ -462,6 +462,10 @@ def explore(page, kernel, live_cell, results, screenshot):
 def rerun(page, kernel, live_cell, results):
     """Run the live cell again: the old view's output is replaced, and its thread
     must stop stepping (nobody draws it) while the new one plays."""
+    play = page.locator(".pj-play")
+    if play.inner_text() == "play":
+        play.click()
+    wait_for(lambda: kernel.probe()["running"], 10, "the view to play")
     kernel.run("_pj_old = live")
     run_cell(page, live_cell)
     widget = page.locator(".jp-Notebook .jp-Cell").nth(live_cell).locator(".pj-view")
