@@ -41,11 +41,13 @@ from .state import State
 IN_FLIGHT = 2  # frames sent and not yet drawn before the stepping waits
 # A kernel may read the browser's acknowledgements only between cells (ipykernel
 # 6 does): while a cell runs (IPython's pre_execute and post_execute events say
-# when), a page that has answered before is taken to be drawing, and the stepping
-# goes on after waiting this long. With the kernel idle, unanswered frames mean
-# that nobody draws them (the page closed, the output cleared): it waits, as it
-# does for a page never seen.
+# when), a page that answered within DRAWING_S before the cell began is taken to
+# be drawing still, and the stepping goes on after waiting STALL_S for it. Any
+# other unanswered frames mean that nobody draws them (the page closed, the
+# output cleared, the cell run again): the stepping waits, as it does for a page
+# never seen.
 STALL_S = 0.5
+DRAWING_S = 1.0
 DRAG_HZ = 2.0  # the drag spring's frequency on the whole scene's mass, at most
 
 
@@ -317,8 +319,9 @@ class _Core:
         self.in_flight = 0
         self.sent: dict[int, float] = {}  # frame -> when it was sent
         self.latency: float | None = None  # send to acknowledgement, seconds
-        self.seen = False  # a page has said hello
+        self.answered = -math.inf  # when a page last said hello or acknowledged
         self.busy = False  # a cell is running (its acknowledgements queue unread)
+        self.cell_began = 0.0
         self.stopped = False
         self.thread: threading.Thread | None = None
         self.shell = _ipython()
@@ -327,6 +330,7 @@ class _Core:
             self.shell.events.register("post_execute", self._cell_ends)
 
     def _cell_starts(self):
+        self.cell_began = time.perf_counter()
         self.busy = True
 
     def _cell_ends(self):
@@ -353,6 +357,7 @@ class _Core:
         if kind == "ack":
             with self.lock:
                 self.in_flight = max(0, self.in_flight - 1)
+                self.answered = time.perf_counter()
                 sent = self.sent.pop(msg.get("frame"), None)
                 if sent is not None:  # a moving average of the round trip
                     rtt = time.perf_counter() - sent
@@ -365,7 +370,7 @@ class _Core:
         elif kind == "hello":  # a (new) page: nothing of ours is in flight there
             with self.lock:
                 self.in_flight = 0
-                self.seen = True
+                self.answered = time.perf_counter()
                 self.wake.notify_all()
             self.send()
         elif kind == "play":
@@ -600,7 +605,11 @@ class _Core:
                     deadline = time.perf_counter()
                     if not self.running:
                         waited = deadline
-                    elif self.seen and self.busy and deadline - waited > STALL_S:
+                    elif (
+                        self.busy
+                        and self.answered > self.cell_began - DRAWING_S
+                        and deadline - waited > STALL_S
+                    ):
                         self.in_flight = 0  # a busy kernel: its acks are queued
                         waited = deadline
                 if self.stopped:

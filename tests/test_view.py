@@ -94,16 +94,18 @@ def test_a_blow_up_says_when_and_what_to_try(chain):
 
 
 def test_the_thread_waits_for_a_page_and_goes_on_while_a_cell_runs(chain, monkeypatch):
-    """Unwatched, the view computes the frames it may have in flight and waits. Once
-    a page has answered, unanswered frames hold it up for STALL_S at most while a
-    cell runs (a kernel may read acknowledgements only between cells), and for
-    good while the kernel is idle (the page closed: nobody draws them)."""
+    """Unwatched, the view computes the frames it may have in flight and waits. A
+    page that was answering when a cell began holds it up for STALL_S at most
+    while the cell runs (a kernel may read acknowledgements only between cells);
+    one silent for longer (closed: nobody draws the frames) holds it up for good,
+    the kernel idle or not."""
     import time
 
     from IPython.core.interactiveshell import InteractiveShell
 
     scene, s0 = chain
     monkeypatch.setattr(view_module, "STALL_S", 0.1)  # (0.5 s: a slower test)
+    monkeypatch.setattr(view_module, "DRAWING_S", 0.5)
     shell = InteractiveShell.instance()  # what get_ipython() returns in a kernel
     try:
         w = pj.view(scene, s0, play=True)  # no page: nobody acknowledges
@@ -115,8 +117,12 @@ def test_the_thread_waits_for_a_page_and_goes_on_while_a_cell_runs(chain, monkey
             time.sleep(1.0)  # the kernel idle: the page would have answered
             quiet = w.frames
             assert quiet <= alone + view_module.IN_FLIGHT
+            shell.run_cell("import time; time.sleep(0.5)")  # silent too long ago
+            assert w.frames <= quiet + view_module.IN_FLIGHT
+            w._core.handle({"type": "ack"})  # drawing until the cell below began
+            quiet = w.frames
             start = time.perf_counter()
-            shell.run_cell("import time; time.sleep(1.0)")  # a cell runs
+            shell.run_cell("import time; time.sleep(1.0)")
             assert time.perf_counter() - start < 1.5  # nothing waits for the view
             assert w.frames >= quiet + 3
             time.sleep(0.5)  # the cell over, the page still silent: it waits again
