@@ -17,7 +17,9 @@ jax.config.update("jax_numpy_dtype_promotion", "strict")
 # notebook runs are here too: .ci/run runs every notebook at full size as well.
 SLOW = (
     "test_notebooks.py::test_notebook_runs",
+    # Both share one fresh-process fixture (about 2 minutes): one run pays for it.
     "test_entry_points.py::test_every_scene_and_solver_traces_and_agrees",
+    "test_entry_points.py::test_first_jit_grad_and_vmap_of_rollouts",
     "test_io_kill.py::test_killed_writers_resume_to_one_run",
     "test_gradients.py::test_gradients_match_central_differences_and_float32",
     "test_fit.py::test_multiple_shooting_recovers_a_chaotic_double_pendulum",
