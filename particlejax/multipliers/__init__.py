@@ -9,11 +9,12 @@ Laid out as lineax lays out its solvers: the Jacobian and its products
 (`jacobian`), the feedback and right-hand side (`feedback`), the structure of the
 system analysed once (`structure`), the shared regularisation (`regularisation`),
 the `MultiplierSolver` base and its family (`base`), and one module per solver
-(`dense`, `tridiagonal`, `cg`, `auto`).
+(`dense`, `tridiagonal`, `blocks`, `cg`, `auto`).
 """
 
 from .auto import Auto
 from .base import Info, MultiplierSolver, solvers
+from .blocks import BlockTridiagonal
 from .cg import CG
 from .dense import Dense
 from .feedback import Baumgarte, rhs
@@ -28,6 +29,7 @@ __all__ = [
     "REFINEMENTS",
     "Auto",
     "Baumgarte",
+    "BlockTridiagonal",
     "Dense",
     "Info",
     "Jacobian",
