@@ -255,15 +255,21 @@ def test_loosened_cg_stops_early_and_direct_solvers_stay_exact():
     cg = scene.multipliers
     assert isinstance(cg, pj.CG)
     q = state0.q + 1e-3 * jnp.asarray(np.random.default_rng(1).normal(size=(36, 3)))
-    jac = pj.multipliers.linearize(scene.constraints, q, jnp.zeros_like(q))
     w = scene.inverse_mass
-    b = jac.C
-    exact, info = cg.solve(jac, w, b)
     loose = cg.loosened(1e-2)
     assert loose.rtol == 1e-2 and not loose.refine
-    x, loose_info = loose.solve(jac, w, b)
+
+    @jax.jit
+    def solves(q):
+        # One compile for both solves (eagerly, each CG op compiles on its own).
+        jac = pj.multipliers.linearize(scene.constraints, q, jnp.zeros_like(q))
+        _, info = cg.solve(jac, w, jac.C)
+        x, loose_info = loose.solve(jac, w, jac.C)
+        residual = jac.mv(w[:, None] * jac.rmv(x)) - jac.C
+        return info, loose_info, residual, jac.C
+
+    info, loose_info, residual, b = solves(q)
     assert int(loose_info.iterations) < int(info.iterations)
-    residual = jac.mv(w[:, None] * jac.rmv(x)) - b
     assert float(jnp.max(jnp.abs(residual))) <= 2e-2 * float(jnp.max(jnp.abs(b)))
     assert float(jnp.max(jnp.abs(residual))) > 1e-10  # it did stop early
     assert pj.Dense().loosened(0.1) == pj.Dense()

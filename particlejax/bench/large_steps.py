@@ -2,15 +2,16 @@
 
     python -m particlejax.bench.large_steps [--sizes 32 100] [--seconds 10 1]
         [--substeps 10 10] [--solve-rtol 0.1] [--repeats 1] [--strain 1e-3]
-        [--no-rk4] [--no-mujoco] [--out DIR]
+        [--multipliers auto block-tridiagonal] [--no-rk4] [--no-mujoco] [--out DIR]
 
 For each n x n rod cloth (`pj.scenes.cloth(n, n)`, float64): `pj.FastProjection`
 at dt = 1/60 with `--substeps` sub-steps a frame, its Newton directions solved
 to the relative residual `--solve-rtol`, and the projection tolerance set to a
 relative rod strain of `--strain`: wall time per frame (median of the repeats,
 compile excluded), the largest rod strain at any frame, and the Newton
-iterations per sub-step's projection and CG iterations per multiplier solve
-(measured on a sample of frames). Beside it, in
+iterations and multiplier-solve iterations (CG's) per frame, counted on a sample
+of frames re-run whole; with `--multipliers`, once per multiplier solver (the
+scene's default CG, the direct `block-tridiagonal`). Beside it, in
 the same run: `pj.RK4()` at its largest stable dt from a short list (per frame
 of 1/60 s), and MuJoCo's own flex cloth with the same points, total mass and two
 corner pins (`flexcomp` grid, elastic stretch, its `discrete` integrator),
@@ -46,14 +47,17 @@ def fast_projection(
     max_iters=100,
     substeps=10,
     solve_rtol=0.1,
+    multipliers="auto",
     log=print,
 ):
-    """FastProjection on the n x n rod cloth for `seconds` at dt = 1/60."""
+    """FastProjection on the n x n rod cloth for `seconds` at dt = 1/60, its
+    multiplier solves by the registered solver named `multipliers`."""
     import jax
 
     import particlejax as pj
 
-    scene, state0 = pj.scenes.cloth(n, n)
+    chosen = pj.multipliers.solvers()[multipliers]()
+    scene, state0 = pj.scenes.cloth(n, n, multipliers=chosen)
     spacing = float(scene.constraints[1].length[0])
     solver = pj.FastProjection(
         tol=strain * spacing,
@@ -76,6 +80,7 @@ def fast_projection(
     done = traj.completed()
     row = {
         "method": "FastProjection",
+        "multipliers": type(scene.resolved(3).multipliers).__name__,
         "n": n,
         "dt": FRAME,
         "substeps": substeps,
@@ -88,13 +93,15 @@ def fast_projection(
         "max_strain": float(np.max(np.asarray(_strain(scene, done.q)))),
     }
     row.update(_iterations(scene, done, solver))
-    log(f"  FastProjection {n}x{n}: {row}")
+    log(f"  FastProjection {n}x{n} ({row['multipliers']}): {row}")
     return row
 
 
 def _iterations(scene, traj, solver, samples: int = 12):
-    """Newton iterations per sub-step's projection and CG iterations per solve,
-    re-run (one sub-step) from `samples` saved frames."""
+    """Newton iterations and multiplier-solve iterations (CG's, 0 for a direct
+    solve) per frame, counted by re-running `samples` saved frames whole: every
+    sub-step's projection, and the last one's velocity projection, as
+    `FastProjection` takes them."""
     import jax
     import jax.numpy as jnp
 
@@ -104,25 +111,33 @@ def _iterations(scene, traj, solver, samples: int = 12):
 
     scene = scene.resolved(3)
     w = scene.inverse_mass[:, None]
-    tol = solver.tol
-    h = FRAME / solver.substeps
+    k = solver.substeps
+    h = FRAME / k
 
     @jax.jit
-    def one(q0, v0):
-        state = pj.State(q0, v0)
-        q = q0 + h * (v0 + h * w * pj.applied_force(scene, 0.0, state))
-        _, _, k = _fast_projection(scene, q, tol, solver.max_iters, solver.solve_rtol)
-        jac = _base.jacobian(scene, q)
-        return k, _base.solve(scene, jac, jac.C, solver.solve_rtol)[1].iterations
+    def frame(q, v):
+        def sub(carry, _):
+            q0, v0 = carry
+            force = pj.applied_force(scene, 0.0, pj.State(q0, v0))
+            v_free = v0 + h * w * force
+            q1, _, newton, solves = _fast_projection(
+                scene, q0 + h * v_free, solver.tol, solver.max_iters, solver.solve_rtol
+            )
+            return (q1, (q1 - q0) / h), (newton, solves)
+
+        (q1, v1), (newton, solves) = jax.lax.scan(sub, (q, v), None, length=k)
+        jac = _base.jacobian(scene, q1, v1)
+        _, info = _base.solve(scene, jac, jac.Cdot, solver.solve_rtol)
+        return jnp.sum(newton), jnp.sum(solves) + info.iterations, jnp.max(newton)
 
     rows = np.unique(np.linspace(0, len(traj) - 2, samples).astype(int))
-    newton, cg = zip(*(one(traj.q[r], traj.v[r]) for r in rows), strict=True)
-    newton, cg = np.asarray(newton), np.asarray(cg)
-    del jnp
+    counts = np.asarray([frame(traj.q[r], traj.v[r]) for r in rows], dtype=float)
+    newton, solves, worst = counts.T
     return {
-        "newton_per_frame_mean": float(newton.mean()),
-        "newton_per_frame_max": int(newton.max()),
-        "cg_per_solve_mean": float(cg.mean()),
+        "newton_per_frame": float(newton.mean()),
+        "newton_per_substep_max": int(worst.max()),
+        "solve_iterations_per_frame": float(solves.mean()),
+        "solve_iterations_per_solve": float(solves.sum() / (newton.sum() + len(rows))),
     }
 
 
@@ -224,6 +239,14 @@ def main(argv=None) -> int:
     p.add_argument("--solve-rtol", type=float, default=0.1)
     p.add_argument("--repeats", type=int, default=1)
     p.add_argument("--max-iters", type=int, default=100)
+    p.add_argument(
+        "--multipliers",
+        nargs="+",
+        default=["auto"],
+        help="multiplier solvers to run FastProjection with, by registered name "
+        "(auto: the scene's default, the sparse CG for these cloths; "
+        "block-tridiagonal: the direct block Cholesky)",
+    )
     p.add_argument("--no-rk4", action="store_true")
     p.add_argument("--no-mujoco", action="store_true")
     p.add_argument("--out", default="bench-results")
@@ -238,11 +261,19 @@ def main(argv=None) -> int:
     load = os.getloadavg()[0]
     print(f"large steps: load average {load:.1f} on {os.cpu_count()} cores", flush=True)
     for n, s, k in zip(args.sizes, seconds, subs, strict=False):
-        rows.append(
-            fast_projection(
-                n, s, args.strain, args.repeats, args.max_iters, k, args.solve_rtol
+        for name in args.multipliers:
+            rows.append(
+                fast_projection(
+                    n,
+                    s,
+                    args.strain,
+                    args.repeats,
+                    args.max_iters,
+                    k,
+                    args.solve_rtol,
+                    name,
+                )
             )
-        )
         if not args.no_mujoco:
             row = mujoco_flex(n, s)
             if row is not None:
@@ -259,11 +290,20 @@ def main(argv=None) -> int:
     os.makedirs(args.out, exist_ok=True)
     with open(os.path.join(args.out, "large_steps.json"), "w") as f:
         json.dump(result, f, indent=1)
-    print(f"{'method':38} {'n':>4} {'dt':>9} {'ms/frame':>9} {'max strain':>10} ok")
+    print(
+        f"{'method':38} {'n':>4} {'dt':>9} {'ms/frame':>9} {'max strain':>10} ok "
+        "newton/frame solve-iterations/frame"
+    )
     for r in rows:
+        method = r["method"] + (f" ({r['multipliers']})" if "multipliers" in r else "")
+        counts = (
+            f" {r['newton_per_frame']:.1f} {r['solve_iterations_per_frame']:.0f}"
+            if "newton_per_frame" in r
+            else ""
+        )
         print(
-            f"{r['method']:38} {r['n']:4d} {r['dt']:9.3g} {r['ms_per_frame']:9.2f} "
-            f"{r['max_strain']:10.2e} {r['completed']}"
+            f"{method:38} {r['n']:4d} {r['dt']:9.3g} {r['ms_per_frame']:9.2f} "
+            f"{r['max_strain']:10.2e} {r['completed']}{counts}"
         )
     return 0
 

@@ -101,7 +101,7 @@ def _no_reverse(scene, q, tol, max_iters, solve_rtol=None):
     frozen = jax.tree_util.tree_map(
         lambda x: jax.lax.stop_gradient(x) if eqx.is_inexact_array(x) else x, scene
     )
-    q1, error, _ = _fast_projection(
+    q1, error, _, _ = _fast_projection(
         frozen, jax.lax.stop_gradient(q), tol, max_iters, solve_rtol
     )
     arrays = [x for x in jax.tree_util.tree_leaves(scene) if eqx.is_inexact_array(x)]
@@ -132,7 +132,8 @@ REVERSE_MODE = (
 
 
 def _fast_projection(scene, q, tol, max_iters, solve_rtol=None):
-    """q on C = 0 by Newton steps along W J(q_k)^T; the final max |C|; the steps.
+    """q on C = 0 by Newton steps along W J(q_k)^T; the final max |C|; the steps;
+    the iterations of their multiplier solves, summed (`Info.iterations`).
 
     Each step is shortened (halved, at most `HALVINGS` times) until it lowers
     max |C|: from a predictor far from the manifold (rods that turn by a large
@@ -142,13 +143,13 @@ def _fast_projection(scene, q, tol, max_iters, solve_rtol=None):
     size = lambda q: jnp.max(jnp.abs(_base.residual(scene.constraints, q)))
 
     def cond(carry):
-        _, err, k = carry
+        _, err, k, _ = carry
         return (err > tol) & (k < max_iters) & jnp.isfinite(err)
 
     def body(carry):
-        q, err, k = carry
+        q, err, k, solves = carry
         jac = _base.jacobian(scene, q)
-        x, _ = _base.solve(scene, jac, jac.C, solve_rtol)
+        x, info = _base.solve(scene, jac, jac.C, solve_rtol)
         dq = w * jac.rmv(x)
 
         def shorter(c):
@@ -164,9 +165,10 @@ def _fast_projection(scene, q, tol, max_iters, solve_rtol=None):
         _, q, e, _ = jax.lax.while_loop(
             worse, shorter, (one, q - dq, size(q - dq), jnp.array(0))
         )
-        return q, e, k + 1
+        return q, e, k + 1, solves + info.iterations.astype(solves.dtype)
 
-    return jax.lax.while_loop(cond, body, (q, size(q), jnp.array(0)))
+    zero = jnp.array(0)
+    return jax.lax.while_loop(cond, body, (q, size(q), zero, zero))
 
 
 HALVINGS = 6
