@@ -52,7 +52,8 @@ class BlockTridiagonal(MultiplierSolver):
     sparse CG's iterations, and exact (to the shared Tikhonov regularisation
     and its refinement step, as `Dense`), however ill-conditioned A is near a
     taut row. `factorised` keeps one factorisation for several right-hand
-    sides (a projection's chord iterations).
+    sides (not for several linearisations: a factorisation reused across a
+    projection's Newton iterations stops converging on a taut cloth, README).
 
     Needs the sparsity `Pattern` of A (library blocks with concrete indices);
     refused with a ValueError otherwise. Not one of `pj.Auto()`'s candidates:
@@ -177,6 +178,7 @@ def _layout_of(structure) -> Layout | None:
     `Pattern`)."""
     if structure is None or structure.pattern is None:
         return None
+    # Kept beside Auto's choices, in the structure's own cache.
     if "block-tridiagonal" not in structure.choices:
         with jax.ensure_compile_time_eval():
             structure.choices["block-tridiagonal"] = _build_layout(structure.pattern)
