@@ -1,24 +1,106 @@
-"""Tridiagonal: the O(m) direct solve for chains."""
+"""Tridiagonal: the O(m) direct solve for chains.
+
+M = s A s + eps I (symmetric positive definite, `direct`'s scaling) is solved as
+a `jax.lax.custom_linear_solve`: its derivatives are solves with the same M (it is
+symmetric: the transposed solve is the solve) plus the bands' own term, never a
+differentiation through the elimination, and every mode (jvp, vjp, vmap) keeps it
+one solve. Small systems (m <= UNROLLED_MAX_ROWS, a chain of up to 16 links)
+factor M = L D L^T once by a fully unrolled elimination in jnp, which XLA fuses
+into the step around it and vmap batches elementwise; larger ones call LAPACK's
+gtsv (jax.lax.linalg.tridiagonal_solve), as lineax's tridiagonal solve does.
+"""
 
 from __future__ import annotations
 
 from typing import ClassVar
 
-import lineax as lx
+import jax
+import jax.numpy as jnp
 
-from .base import MultiplierSolver
-from .dense import direct
+from .base import Info, MultiplierSolver
+from .regularisation import refined, regularisation, scale
+
+
+def _ldl(diag, off):
+    """M = L D L^T of the symmetric tridiagonal M (diagonal `diag`, shape (m,),
+    off-diagonal `off`, shape (m - 1,)): (D's diagonal, shape (m,), L's
+    subdiagonal, shape (m - 1,)). No pivoting: M is positive definite."""
+
+    def eliminate(d, row):
+        a, o = row
+        ell = o / d
+        d = a - ell * o
+        return d, (d, ell)
+
+    _, (d, ell) = jax.lax.scan(eliminate, diag[0], (diag[1:], off), unroll=True)
+    return jnp.concatenate([diag[:1], d]), ell
+
+
+def _ldl_solve(d, ell, r):
+    """x = M^-1 r, shape (m,), from `_ldl`'s factors."""
+
+    def forward(z, row):
+        ri, li = row
+        z = ri - li * z
+        return z, z
+
+    _, z = jax.lax.scan(forward, r[0], (r[1:], ell), unroll=True)
+    y = jnp.concatenate([r[:1], z]) / d
+
+    def backward(x, row):
+        yi, li = row
+        x = yi - li * x
+        return x, x
+
+    _, x = jax.lax.scan(backward, y[-1], (y[:-1], ell), reverse=True, unroll=True)
+    return jnp.concatenate([x, y[-1:]])
+
+
+def symmetric_tridiagonal_solver(diag, off, unrolled: bool):
+    """r -> M^-1 r for the symmetric positive definite tridiagonal M with diagonal
+    `diag`, shape (m,), and off-diagonal `off`, shape (m - 1,); r of shape (m,).
+
+    Differentiable in diag, off and r in forward and reverse mode (a
+    custom_linear_solve: the tangent and the cotangent are solves with M).
+    unrolled: factor once in jnp (small m); else LAPACK's gtsv per solve.
+    """
+    zero = jnp.zeros_like(diag[:1])
+
+    def matvec(x):
+        return (
+            diag * x
+            + jnp.concatenate([off * x[1:], zero])
+            + jnp.concatenate([zero, off * x[:-1]])
+        )
+
+    if unrolled:
+        d, ell = jax.lax.stop_gradient(_ldl(diag, off))
+        inverse = lambda r: _ldl_solve(d, ell, r)
+    else:
+        dl = jax.lax.stop_gradient(jnp.concatenate([zero, off]))
+        du = jax.lax.stop_gradient(jnp.concatenate([off, zero]))
+        dd = jax.lax.stop_gradient(diag)
+        inverse = lambda r: jax.lax.linalg.tridiagonal_solve(dl, dd, du, r[:, None])[
+            :, 0
+        ]
+    return lambda r: jax.lax.custom_linear_solve(
+        matvec, r, lambda _, r: inverse(r), symmetric=True
+    )
 
 
 class Tridiagonal(MultiplierSolver):
-    """O(m) direct solve (lineax's tridiagonal LAPACK solve) for scenes whose rows
-    couple only to their neighbours: every movable particle is touched by at most
-    two rows, and those consecutive. A chain of rods listed in order is one; so is
-    any rope. Refused, with a ValueError, for any other structure.
+    """O(m) direct solve for scenes whose rows couple only to their neighbours:
+    every movable particle is touched by at most two rows, and those consecutive.
+    A chain of rods listed in order is one; so is any rope. Refused, with a
+    ValueError, for any other structure.
+
+    Systems of up to UNROLLED_MAX_ROWS rows are factored by an unrolled
+    elimination that XLA fuses; larger ones by LAPACK's tridiagonal solve.
     """
 
     name: ClassVar[str] = "tridiagonal"
     auto_priority: ClassVar[float] = 0.0
+    UNROLLED_MAX_ROWS: ClassVar[int] = 16
 
     def suits(self, structure):
         return structure.tridiagonal
@@ -32,9 +114,14 @@ class Tridiagonal(MultiplierSolver):
             )
 
     def solve(self, jac, w, b):
-        def operator(s, eps):
-            diag = jac.diagonal(w) * s * s + eps
-            off = jac.superdiagonal(w) * s[:-1] * s[1:]
-            return lx.TridiagonalLinearOperator(diag, off, off)
-
-        return direct(jac, w, b, operator, lx.Tridiagonal())
+        # `direct`'s regularised solve (dense.py): Jacobi scaling s, M = s A s +
+        # eps I factored once, one refinement step.
+        s = 1 / jnp.sqrt(scale(jac, w))
+        eps = regularisation(b.dtype)
+        diag = jac.diagonal(w) * s * s + eps
+        off = jac.superdiagonal(w) * s[:-1] * s[1:]
+        solve = symmetric_tridiagonal_solver(
+            diag, off, unrolled=jac.m <= self.UNROLLED_MAX_ROWS
+        )
+        y = refined(solve, s * b, lambda y: eps * y)
+        return s * y, Info(jnp.array(0), jnp.array(True))
