@@ -12,6 +12,7 @@ gtsv (jax.lax.linalg.tridiagonal_solve), as lineax's tridiagonal solve does.
 
 from __future__ import annotations
 
+import functools
 from typing import ClassVar
 
 import jax
@@ -56,6 +57,18 @@ def _ldl_solve(d, ell, r):
     return jnp.concatenate([x, y[-1:]])
 
 
+@functools.partial(jax.jit, static_argnums=2)
+def _factors(diag, off, unrolled: bool):
+    """What the solves reuse, outside differentiation (custom_linear_solve
+    differentiates through the matrix, not its factors): `_ldl`'s factors, or
+    the three bands gtsv takes. One equation of the caller's program either way."""
+    if unrolled:
+        return jax.lax.stop_gradient(_ldl(diag, off))
+    zero = jnp.zeros_like(diag[:1])
+    bands = (jnp.concatenate([zero, off]), diag, jnp.concatenate([off, zero]))
+    return jax.lax.stop_gradient(bands)
+
+
 def symmetric_tridiagonal_solver(diag, off, unrolled: bool):
     """r -> M^-1 r for the symmetric positive definite tridiagonal M with diagonal
     `diag`, shape (m,), and off-diagonal `off`, shape (m - 1,); r of shape (m,).
@@ -73,16 +86,11 @@ def symmetric_tridiagonal_solver(diag, off, unrolled: bool):
             + jnp.concatenate([zero, off * x[:-1]])
         )
 
+    factors = _factors(diag, off, unrolled)
     if unrolled:
-        d, ell = jax.lax.stop_gradient(_ldl(diag, off))
-        inverse = lambda r: _ldl_solve(d, ell, r)
+        inverse = lambda r: _ldl_solve(*factors, r)
     else:
-        dl = jax.lax.stop_gradient(jnp.concatenate([zero, off]))
-        du = jax.lax.stop_gradient(jnp.concatenate([off, zero]))
-        dd = jax.lax.stop_gradient(diag)
-        inverse = lambda r: jax.lax.linalg.tridiagonal_solve(dl, dd, du, r[:, None])[
-            :, 0
-        ]
+        inverse = lambda r: jax.lax.linalg.tridiagonal_solve(*factors, r[:, None])[:, 0]
     return lambda r: jax.lax.custom_linear_solve(
         matvec, r, lambda _, r: inverse(r), symmetric=True
     )
