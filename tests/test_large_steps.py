@@ -81,12 +81,13 @@ def _pendulum_reference(t1, length=1.0, g=9.81, angle=np.pi / 2):
     return length * np.array([np.sin(theta), -np.cos(theta)])
 
 
+# RATTLE's substeps are its smaller steps (test_rattle_substeps_are_the_smaller_steps),
+# so its order with substeps follows; FastProjection's substeps are checked here.
 @pytest.mark.parametrize(
     "solver, order",
     [
         (pj.RATTLE(tol=1e-13), 2),
         (pj.FastProjection(tol=1e-13), 1),
-        (pj.RATTLE(tol=1e-13, substeps=3), 2),
         (pj.FastProjection(tol=1e-13, substeps=3), 1),
     ],
 )
