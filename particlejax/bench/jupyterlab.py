@@ -46,6 +46,12 @@ import time
 import urllib.request
 from pathlib import Path
 
+try:  # jupyterlab's own dependencies, there wherever it is installed
+    import jupyter_client
+    import nbformat
+except ImportError:
+    jupyter_client = nbformat = None
+
 ROOT = Path(__file__).resolve().parents[2]  # the checkout holding particlejax/
 TIMER = (
     "# Added by particlejax.bench.jupyterlab: a cell that times itself.\n"
@@ -100,8 +106,6 @@ def free_port() -> int:
 def prepare(notebook: str, folder: Path) -> tuple[Path, int]:
     """A copy of notebooks/NAME.ipynb in folder with the timing and busy cells
     after the live view's cell; returns (path, index of the live cell)."""
-    import nbformat
-
     nb = nbformat.read(ROOT / "notebooks" / f"{notebook}.ipynb", as_version=4)
     live = next(
         k
@@ -178,9 +182,9 @@ class Kernel:
     """A second client of the notebook's kernel (its connection file)."""
 
     def __init__(self, connection_file: Path):
-        from jupyter_client import BlockingKernelClient
-
-        self.client = BlockingKernelClient(connection_file=str(connection_file))
+        self.client = jupyter_client.BlockingKernelClient(
+            connection_file=str(connection_file)
+        )
         self.client.load_connection_file()
         self.client.start_channels()
         self.client.wait_for_ready(timeout=60)
@@ -533,6 +537,8 @@ def main(argv=None, prog="python -m particlejax.bench.jupyterlab") -> int:
     try:
         import jupyterlab  # noqa: F401
     except ImportError:
+        jupyterlab = None
+    if jupyterlab is None or jupyter_client is None or nbformat is None:
         print(
             "skipped: jupyterlab is not installed in this interpreter "
             f"({sys.executable}); in a separate environment: python -m venv ENV && "

@@ -226,30 +226,37 @@ def _levels(m, rows, cols) -> np.ndarray:
     coupling joins rows of the same or adjacent levels. Each connected part
     starts from a pseudo-peripheral row (the far end of a search from its
     lowest row), so levels are narrow, and follows the previous part."""
-    from scipy.sparse import csr_matrix
-    from scipy.sparse.csgraph import connected_components
-
-    graph = csr_matrix((np.ones(rows.size), (rows, cols)), shape=(m, m))
-    count, part = connected_components(graph, directed=False)
+    src, dst = np.concatenate([rows, cols]), np.concatenate([cols, rows])
     level = np.zeros(m, np.int64)
+    seen = np.zeros(m, bool)
     offset = 0
-    for p in range(count):  # once per structure, in NumPy
-        start = int(np.argmax(part == p))
+    while not seen.all():  # once per connected part, in NumPy
+        start = int(np.argmin(seen))
         for _ in range(2):
-            depth = _depths(graph, start)
-            start = int(np.argmax(np.where(part == p, depth, -1)))
-        depth = _depths(graph, start)
-        mine = part == p
+            start = int(np.argmax(_depths(m, src, dst, start)))
+        depth = _depths(m, src, dst, start)
+        mine = depth >= 0
         level[mine] = offset + depth[mine]
         offset += int(depth[mine].max()) + 1
+        seen |= mine
     return level
 
 
-def _depths(graph, start) -> np.ndarray:
-    from scipy.sparse.csgraph import shortest_path
-
-    depth = shortest_path(graph, unweighted=True, indices=start, directed=False)
-    return np.where(np.isfinite(depth), depth, -1).astype(np.int64)
+def _depths(m, src, dst, start) -> np.ndarray:
+    """Edges from each row from start along the coupling graph (src -> dst, both
+    directions listed), shape (m,): -1 where start's part does not reach."""
+    depth = np.full(m, -1, np.int64)
+    depth[start] = 0
+    frontier = np.zeros(m, bool)
+    frontier[start] = True
+    d = 0
+    while frontier.any():  # once per level
+        d += 1
+        reached = np.zeros(m, bool)
+        reached[dst[frontier[src]]] = True
+        frontier = reached & (depth < 0)
+        depth[frontier] = d
+    return depth
 
 
 def _merge(widths) -> tuple[np.ndarray, int]:
