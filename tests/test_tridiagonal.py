@@ -66,12 +66,13 @@ def test_tridiagonal_solver_equals_the_lineax_path_on_a_chain():
     w = scene.inverse_mass
     b = jnp.asarray(rng.normal(size=jac.m))
 
-    def operator(s, eps):
+    def factorise(s, eps):
         diag = jac.diagonal(w) * s * s + eps
         off = jac.superdiagonal(w) * s[:-1] * s[1:]
-        return lx.TridiagonalLinearOperator(diag, off, off)
+        op = lx.TridiagonalLinearOperator(diag, off, off)
+        return lambda r: lx.linear_solve(op, r, lx.Tridiagonal(), throw=False).value
 
-    ref, _ = jax.jit(lambda: direct(jac, w, b, operator, lx.Tridiagonal()))()
+    ref, _ = jax.jit(lambda: direct(jac, w, b, factorise))()
     lam, _ = jax.jit(pj.Tridiagonal().solve)(jac, w, b)
     np.testing.assert_allclose(lam, ref, rtol=1e-12, atol=1e-12 * float(abs(ref).max()))
 

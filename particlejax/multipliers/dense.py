@@ -11,22 +11,18 @@ from .base import Info, MultiplierSolver
 from .regularisation import refined, regularisation, scale
 
 
-def direct(jac, w, b, operator, solver):
-    """The regularised direct solve shared by `Dense` and `Tridiagonal`.
+def direct(jac, w, b, factorise):
+    """The regularised direct solve shared by `Dense`, `Tridiagonal` (and
+    `BlockTridiagonal`'s scheme): (lam, Info).
 
     Jacobi scaling s = diag(A)^-1/2 makes the diagonal one, so eps is relative to
-    every row however its masses compare with the others'. `operator(s, eps)` builds
-    M = s A s + eps I in the solver's format; it is factorised once and reused by
-    every refinement step.
+    every row however its masses compare with the others'. `factorise(s, eps)`
+    factorises M = s A s + eps I once and returns r -> M^-1 r, shape (m,) -> (m,),
+    which every refinement step reuses.
     """
     s = 1 / jnp.sqrt(scale(jac, w))
     eps = regularisation(b.dtype)
-    op = operator(s, eps)
-    state = solver.init(op, {})
-    # throw=False: a blown-up state must reach simulate's non-finite check, which
-    # names the time, rather than stop here inside lineax.
-    solve = lambda r: lx.linear_solve(op, r, solver, state=state, throw=False).value
-    y = refined(solve, s * b, lambda y: eps * y)
+    y = refined(factorise(s, eps), s * b, lambda y: eps * y)
     return s * y, Info(jnp.array(0), jnp.array(True))
 
 
@@ -49,8 +45,15 @@ class Dense(MultiplierSolver):
         J = jac.dense().reshape(jac.m, -1)
         A = (J * jnp.repeat(w, J.shape[1] // w.shape[0])) @ J.T
 
-        def operator(s, eps):
+        def factorise(s, eps):
             M = s[:, None] * A * s[None, :] + eps * jnp.eye(jac.m, dtype=A.dtype)
-            return lx.MatrixLinearOperator(M, lx.positive_semidefinite_tag)
+            op = lx.MatrixLinearOperator(M, lx.positive_semidefinite_tag)
+            solver = lx.Cholesky()
+            state = solver.init(op, {})
+            # throw=False: a blown-up state must reach simulate's non-finite check,
+            # which names the time, rather than stop here inside lineax.
+            return lambda r: (
+                lx.linear_solve(op, r, solver, state=state, throw=False).value
+            )
 
-        return direct(jac, w, b, operator, lx.Cholesky())
+        return direct(jac, w, b, factorise)

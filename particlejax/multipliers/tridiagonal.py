@@ -18,8 +18,8 @@ from typing import ClassVar
 import jax
 import jax.numpy as jnp
 
-from .base import Info, MultiplierSolver
-from .regularisation import refined, regularisation, scale
+from .base import MultiplierSolver
+from .dense import direct
 
 
 def _ldl(diag, off):
@@ -122,14 +122,11 @@ class Tridiagonal(MultiplierSolver):
             )
 
     def solve(self, jac, w, b):
-        # `direct`'s regularised solve (dense.py): Jacobi scaling s, M = s A s +
-        # eps I factored once, one refinement step.
-        s = 1 / jnp.sqrt(scale(jac, w))
-        eps = regularisation(b.dtype)
-        diag = jac.diagonal(w) * s * s + eps
-        off = jac.superdiagonal(w) * s[:-1] * s[1:]
-        solve = symmetric_tridiagonal_solver(
-            diag, off, unrolled=jac.m <= self.UNROLLED_MAX_ROWS
-        )
-        y = refined(solve, s * b, lambda y: eps * y)
-        return s * y, Info(jnp.array(0), jnp.array(True))
+        diag, off = jac.diagonal(w), jac.superdiagonal(w)
+        unrolled = jac.m <= self.UNROLLED_MAX_ROWS
+
+        def factorise(s, eps):
+            scaled = (diag * s * s + eps, off * s[:-1] * s[1:])
+            return symmetric_tridiagonal_solver(*scaled, unrolled)
+
+        return direct(jac, w, b, factorise)
