@@ -2,8 +2,10 @@
 
 Run as a script, it is a zygote: it imports particlejax once (without starting
 JAX's runtime, so forking it is safe), then for each trial forks a writer, lets it
-write for a random time and kills it with SIGKILL, and keeps a copy of the
-directory as the kill left it. The test then resumes every copy and compares it
+write one to three chunks and a random part of the next, kills it with SIGKILL,
+and keeps a copy of the directory as the kill left it. The kills are counted in
+the writer's chunks (it reports each on a pipe), not in seconds, so the writers
+are killed mid-run on a loaded machine too. The test then resumes every copy and compares it
 with one uninterrupted run.
 
 A writer replaces `pj.simulate` by `standin`, a NumPy rollout with the same
@@ -118,16 +120,21 @@ def main(work: Path, kills: int, seed: int) -> None:
     os.read(r, 1)
     os.close(r)
     os.waitpid(pid, 0)
-    # Kills land uniformly over most of the time one whole rollout takes to write
-    # (a resumed one has less left to do).
-    duration = float((work / "duration").read_text())
+    # A kill lands at a uniform time within the chunk after the writer's k-th.
+    chunks = round(T1 / DT) // CHUNK_STEPS
+    chunk_s = float((work / "duration").read_text()) / chunks
     shutil.rmtree(work / "warm")
     shutil.rmtree(work / "timed")
 
     def writer(ready):
         write(work / "warm-up", t1=3 * CHUNK_STEPS * DT)  # as in calibrate
         ready()
-        write(directory)
+
+        def reporting(*args, **kwargs):
+            ready()  # one byte per chunk begun
+            return standin(*args, **kwargs)
+
+        write(directory, simulate=reporting)
 
     trials = []
     for i in range(kills):
@@ -135,10 +142,11 @@ def main(work: Path, kills: int, seed: int) -> None:
             shutil.rmtree(directory)  # done: the next trials start a fresh one
         pid, r = _fork(writer)
         os.read(r, 1)
-        os.close(r)
-        delay = rng.uniform(0, 0.7 * duration)
+        begun = sum(len(os.read(r, 1)) for _ in range(rng.randint(1, 3)))
+        delay = rng.uniform(0, chunk_s)
         time.sleep(delay)
         os.kill(pid, signal.SIGKILL)
+        os.close(r)
         _, code = os.waitpid(pid, 0)
         snapshot = work / f"kill-{i:03d}"
         if directory.exists():
@@ -146,6 +154,7 @@ def main(work: Path, kills: int, seed: int) -> None:
         shutil.rmtree(work / "warm-up", ignore_errors=True)
         trials.append(
             {
+                "chunks_begun": begun,
                 "delay": delay,
                 "killed": os.WIFSIGNALED(code),
                 "snapshot": snapshot.name if snapshot.exists() else None,
