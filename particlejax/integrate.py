@@ -344,6 +344,14 @@ def _check_driven(scene: Scene, solver) -> None:
         )
 
 
+@eqx.filter_jit
+def _force_velocity_jvp(scene: Scene, state: State, u):
+    """(d applied force / d v) u, shape (n, d): compiled once per structure (eagerly,
+    op by op, it cost more than a short rollout)."""
+    a = lambda v: applied_force(scene, 0.0, State(state.q, v))
+    return jax.jvp(a, (state.v,), (u,))[1]
+
+
 def _check_separable(scene: Scene, state: State) -> None:
     """SemiImplicitEuler's velocity update sees positions only: refuse what needs v."""
     if scene.constraints:
@@ -351,11 +359,10 @@ def _check_separable(scene: Scene, state: State) -> None:
             "solver: diffrax.SemiImplicitEuler() cannot enforce constraints (the "
             "multiplier system needs velocities); use pj.RK4() or another solver"
         )
-    a = lambda v: applied_force(scene, 0.0, State(state.q, v))
     # A random direction: a uniform one would miss forces on relative velocity.
     u = np.random.default_rng(0).normal(size=state.v.shape).astype(state.v.dtype)
-    with jax.ensure_compile_time_eval():
-        _, dadv = jax.jvp(a, (state.v,), (jnp.asarray(u),))
+    with jax.ensure_compile_time_eval():  # concrete in a caller's jit too
+        dadv = _force_velocity_jvp(scene, state, jnp.asarray(u))
     if _checks.concrete(dadv) and np.any(np.asarray(dadv) != 0):
         raise ValueError(
             "solver: diffrax.SemiImplicitEuler() needs forces independent of "

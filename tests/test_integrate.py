@@ -120,6 +120,12 @@ def test_semi_implicit_euler_is_refused_where_it_cannot_apply():
     scene, state0 = pj.scenes.spring(kd=0.1)
     with pytest.raises(ValueError, match="velocity"):
         pj.simulate(scene, state0, 1.0, 1e-3, solver=diffrax.SemiImplicitEuler())
+    # Also inside a caller's jit (the check is compiled, and run where it is called).
+    rollout = lambda: pj.simulate(
+        scene, state0, 1.0, 1e-3, solver=diffrax.SemiImplicitEuler()
+    )
+    with pytest.raises(ValueError, match="velocity"):
+        jax.jit(rollout)()
 
 
 def test_save_every_keeps_exact_steps_and_t1():
