@@ -53,6 +53,8 @@ class FitResult(tuple):
     optax.lbfgs()) or "optax" (the optimizer given).  jacobian: how the
     derivatives were taken: "forward" (one jvp per unknown) or "reverse" (vjps).
     unknowns: how many numbers were fitted (parameters and free states).
+    preconditioned: whether the unknowns were rescaled by their sensitivities
+    (see `pj.fit`'s precondition).
     """
 
     scene: Scene
@@ -63,6 +65,7 @@ class FitResult(tuple):
     method: str
     jacobian: str
     unknowns: int
+    preconditioned: bool
 
     def __new__(
         cls,
@@ -75,12 +78,14 @@ class FitResult(tuple):
         method="lbfgs",
         jacobian="reverse",
         unknowns=0,
+        preconditioned=False,
     ):
         items = (scene, history, states) if with_states else (scene, history)
         self = super().__new__(cls, items)
         self.scene, self.history, self.states = scene, history, states
         self.reason, self.grad_norm = reason, grad_norm
         self.method, self.jacobian, self.unknowns = method, jacobian, unknowns
+        self.preconditioned = preconditioned
         return self
 
     @property
@@ -122,6 +127,8 @@ def fit(
     progress: bool | None = None,
     return_states: bool = False,
     independent: bool = False,
+    callback: Callable[[int, Scene, float], Any] | None = None,
+    precondition: bool | None = None,
     **simulate_options,
 ) -> FitResult | list[FitResult]:
     """Fit the leaves `params` selects so that rollouts of `scene` match `observed`.
@@ -185,6 +192,19 @@ def fit(
         step vmapped over the fits; each fit stops on its own), returned as a list
         of b `FitResult`s. Default False: one set of parameters for the whole
         batch, one loss over all its trajectories (their rollouts vmapped).
+    callback: called on the host after each iteration as callback(k, scene, loss):
+        k the iteration (0, 1, ...), scene the `pj.Scene` at the point whose loss
+        was just evaluated (Levenberg-Marquardt: the accepted point), loss that
+        point's loss; e.g. to record the fitted values' error against a known
+        truth as the fit goes. Its return value is ignored. Not with independent.
+    precondition: for L-BFGS or an optax optimizer, rescale each fitted number by
+        its own sensitivity before the first step: the diagonal of J^T J
+        (Hutchinson's estimate, a few vjps of the residuals at the guess), so that
+        numbers the data see strongly and weakly (a cloth's taut and slack springs)
+        converge together. Default: on for the default L-BFGS with more than 64
+        unknowns (`method` "auto" or "lbfgs"), off otherwise. Levenberg-Marquardt
+        scales by J^T J itself: precondition=True with it (or with independent) is
+        a ValueError. `FitResult.preconditioned` says whether it ran.
     simulate_options: passed on to `pj.simulate` (solver, adjoint, ...).
 
     Returns a `FitResult`: it unpacks as (fitted scene, loss history of shape
@@ -207,6 +227,18 @@ def fit(
         )
     if not isinstance(independent, bool):
         raise TypeError(f"independent: expected True or False, got {independent!r}")
+    if callback is not None and not callable(callback):
+        raise TypeError(f"callback: expected a function or None, got {callback!r}")
+    if precondition and independent:
+        raise ValueError(
+            "precondition: independent fits run Levenberg-Marquardt, which scales "
+            "each unknown by J^T J already; pass precondition=None"
+        )
+    if callback is not None and independent:
+        raise ValueError(
+            "callback: not available with independent=True; fit the trajectories "
+            "one at a time to follow each fit"
+        )
     if not isinstance(steps, (int, np.integer)) or steps < 1:
         raise ValueError(f"steps: must be an int >= 1, got {steps!r}")
     for name, tol in (("rtol", rtol), ("gtol", gtol)):
@@ -368,13 +400,38 @@ def fit(
     ).shape[0]
     method, jacobian = _methods.choose(method, jacobian, optimizer, p, R)
     problem = _methods.in_mode(problem, jacobian)
+    if precondition is None:
+        precondition = method == "lbfgs" and p > _methods.LM_MAX
+    elif not isinstance(precondition, bool):
+        raise TypeError(
+            f"precondition: expected True, False or None, got {precondition!r}"
+        )
+    elif precondition and method == "levenberg-marquardt":
+        raise ValueError(
+            "precondition: Levenberg-Marquardt scales each unknown by J^T J "
+            "already; pass precondition=None or use method='lbfgs'"
+        )
+    if precondition:
+        problem = _methods.precondition(problem, u, data)
+    transforms = problem.transforms
     show = steps >= 50 if progress is None else bool(progress)
     bar = _progress(steps, show)
+    if callback is None:
+        report = None
+    else:
+        where = _selection(scene, params)
+
+        def report(k, u_k, value):
+            values = [tr(x) for tr, x in zip(transforms, u_k["params"], strict=True)]
+            callback(k, _put(scene, where, values), value)
+
     if method == "levenberg-marquardt":
-        run = _run_least_squares(problem, u, data, steps, rtol, gtol, jacobian, bar)
+        run = _run_least_squares(
+            problem, u, data, steps, rtol, gtol, jacobian, bar, report
+        )
     else:
         run = _run_optax(
-            problem, optimizer, u, data, dtype, steps, rtol, gtol, jacobian, bar
+            problem, optimizer, u, data, dtype, steps, rtol, gtol, jacobian, bar, report
         )
     bar.close()
     best_u, history, reason, gnorm = run
@@ -396,11 +453,15 @@ def fit(
         method,
         jacobian,
         p,
+        precondition,
     )
 
 
-def _run_optax(problem, optimizer, u, data, dtype, steps, rtol, gtol, jacobian, bar):
-    """The optax loop: (best u, loss history, reason, last |grad|)."""
+def _run_optax(
+    problem, optimizer, u, data, dtype, steps, rtol, gtol, jacobian, bar, report=None
+):
+    """The optax loop: (best u, loss history, reason, last |grad|). report: None
+    or report(k, u, loss) after iteration k."""
 
     forward = jacobian == "forward"
     optimizer = _with_extra_args(
@@ -423,6 +484,8 @@ def _run_optax(problem, optimizer, u, data, dtype, steps, rtol, gtol, jacobian, 
         if value < best:
             best_u, best = u, value
         bar.update(value)
+        if report is not None:
+            report(len(history), u, value)
         reason = _stopped(history, value, gnorm, g0, rtol, gtol)
         history.append(value)
         g0 = gnorm if g0 is None else g0
@@ -439,8 +502,11 @@ def _run_optax(problem, optimizer, u, data, dtype, steps, rtol, gtol, jacobian, 
     return best_u, history, reason, gnorm
 
 
-def _run_least_squares(problem, u, data, steps, rtol, gtol, jacobian, bar):
+def _run_least_squares(
+    problem, u, data, steps, rtol, gtol, jacobian, bar, report=None
+):
     """The Levenberg-Marquardt loop: (best u, loss history, reason, last |grad|).
+    report: None or report(k, u, loss) after iteration k (u the accepted point).
 
     The history holds the loss at the accepted point after each step (a rejected
     trial leaves it unchanged), so it never rises."""
@@ -460,6 +526,8 @@ def _run_least_squares(problem, u, data, steps, rtol, gtol, jacobian, bar):
         # Nothing left to gain by the model's own account: converged to rtol.
         if np.isfinite(value) and decrease <= rtol * value:
             reason = "rtol" if reason == "steps" else reason
+        if report is not None:
+            report(len(history), unravel(state.y), value)
         history.append(value)
         g0 = gnorm if g0 is None else g0
         if reason != "steps":

@@ -349,3 +349,55 @@ lm_step = eqx.filter_jit(_lm_step)
 # unknowns, state and data have a leading axis of fits).
 lm_step_each = eqx.filter_jit(eqx.filter_vmap(_lm_step, in_axes=(None, 0, 0, 0, None)))
 lm_init_each = eqx.filter_vmap(lm_init, in_axes=(None, 0, 0))
+
+
+# ---------------------------------------------------------------------------
+# Diagonal preconditioning for the gradient methods.
+
+# Hutchinson samples (one vjp each) for the sensitivities, and the most a unit may
+# differ from the median one: a number the data hardly see is not sent across the
+# parameter space by a tiny curvature estimate.
+PRECONDITION_SAMPLES = 4
+UNIT_RANGE = (1e-2, 1e1)
+
+
+@eqx.filter_jit
+def _sensitivities(problem: _Problem, u, data, key, samples: int):
+    """diag(J^T J) of the residuals r(params) at u, one array per fitted leaf,
+    by Hutchinson's estimator: for z with independent +-1 entries,
+    E[(J^T z)_k^2] = sum_r J_rk^2. One rollout, then `samples` vjps."""
+    states = problem.free_states(u, data)
+    res, pull = jax.vjp(lambda p: problem.residuals(p, *states, data), u["params"])
+    res = jnp.where(jnp.isfinite(res), res, 0.0)
+
+    def one(k):
+        z = jax.random.rademacher(k, res.shape, res.dtype)
+        return jax.tree.map(jnp.square, pull(z)[0])
+
+    total = jax.lax.map(one, jax.random.split(key, samples))
+    return jax.tree.map(lambda x: jnp.mean(x, axis=0), total)
+
+
+def precondition(problem: _Problem, u, data, samples: int = PRECONDITION_SAMPLES):
+    """The problem with each fitted number rescaled by its sensitivity, d_k =
+    sum_r (dr_r / du_k)^2 (the Gauss-Newton curvature's diagonal): unit_k =
+    sqrt(median(d) / d_k), clipped to UNIT_RANGE. In the rescaled variables the
+    diagonal of J^T J is about constant, which L-BFGS (whose curvature model starts
+    from a multiple of the identity) needs when the unknowns' effects on the data
+    differ by orders of magnitude (the stiff springs of a cloth against its slack
+    ones). The free states keep their scaling."""
+    d = _sensitivities(problem, u, data, jax.random.PRNGKey(0), samples)
+    flat = np.concatenate([np.asarray(x).reshape(-1) for x in d])
+    ref = float(np.median(flat[flat > 0])) if np.any(flat > 0) else 1.0
+    lo, hi = UNIT_RANGE
+    transforms = tuple(
+        dataclasses.replace(
+            tr,
+            unit=jnp.asarray(
+                np.clip(np.sqrt(ref / np.maximum(np.asarray(x), ref * lo**2)), lo, hi),
+                tr.x0.dtype,
+            ),
+        )
+        for tr, x in zip(problem.transforms, d, strict=True)
+    )
+    return dataclasses.replace(problem, transforms=transforms)

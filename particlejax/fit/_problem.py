@@ -30,18 +30,23 @@ from ..state import State
 
 
 class _Transform(eqx.Module):
-    """x = exp(u) * x0 (log-space, for positive leaves) or x = x0 + scale * u.
+    """x = exp(unit u) x0 (log-space, for positive leaves) or x = x0 + scale unit u.
 
     Both make u = 0 the initial guess and one unit of u a relative change of order
     one, so a single learning rate (or L-BFGS's first step) suits every leaf,
-    whatever its physical units.
+    whatever its physical units. unit (x0's shape, ones unless preconditioned)
+    rescales each number by its own sensitivity, so that the loss curves about
+    as much along every u (a diagonal preconditioner, see `_methods.precondition`).
     """
 
     x0: jax.Array
     scale: jax.Array
     log: bool = eqx.field(static=True)
+    unit: jax.Array | None = None
 
     def __call__(self, u):
+        if self.unit is not None:
+            u = self.unit * u
         if self.log:
             return self.x0 * jnp.exp(u)
         return self.x0 + self.scale * u
