@@ -502,9 +502,7 @@ def _run_optax(
     return best_u, history, reason, gnorm
 
 
-def _run_least_squares(
-    problem, u, data, steps, rtol, gtol, jacobian, bar, report=None
-):
+def _run_least_squares(problem, u, data, steps, rtol, gtol, jacobian, bar, report=None):
     """The Levenberg-Marquardt loop: (best u, loss history, reason, last |grad|).
     report: None or report(k, u, loss) after iteration k (u the accepted point).
 

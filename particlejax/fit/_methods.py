@@ -361,13 +361,12 @@ PRECONDITION_SAMPLES = 4
 UNIT_RANGE = (1e-2, 1e1)
 
 
-@eqx.filter_jit
-def _sensitivities(problem: _Problem, u, data, key, samples: int):
-    """diag(J^T J) of the residuals r(params) at u, one array per fitted leaf,
-    by Hutchinson's estimator: for z with independent +-1 entries,
-    E[(J^T z)_k^2] = sum_r J_rk^2. One rollout, then `samples` vjps."""
-    states = problem.free_states(u, data)
-    res, pull = jax.vjp(lambda p: problem.residuals(p, *states, data), u["params"])
+def column_norms(r, y, key, samples: int):
+    """diag(J^T J) for J = dr/dy at y, the same pytree as y, by Hutchinson's
+    estimator: for z with independent +-1 entries, E[(J^T z)_k^2] = sum_r J_rk^2.
+    One evaluation of r, then `samples` vjps (one at a time: each holds only the
+    rollout's checkpoints). r: y -> (R,); non-finite rows count as 0."""
+    res, pull = jax.vjp(r, y)
     res = jnp.where(jnp.isfinite(res), res, 0.0)
 
     def one(k):
@@ -376,6 +375,14 @@ def _sensitivities(problem: _Problem, u, data, key, samples: int):
 
     total = jax.lax.map(one, jax.random.split(key, samples))
     return jax.tree.map(lambda x: jnp.mean(x, axis=0), total)
+
+
+@eqx.filter_jit
+def _sensitivities(problem: _Problem, u, data, key, samples: int):
+    """`column_norms` of the residuals r(params) at u, one array per fitted leaf."""
+    states = problem.free_states(u, data)
+    r = lambda p: problem.residuals(p, *states, data)
+    return column_norms(r, u["params"], key, samples)
 
 
 def precondition(problem: _Problem, u, data, samples: int = PRECONDITION_SAMPLES):

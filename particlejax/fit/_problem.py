@@ -42,11 +42,10 @@ class _Transform(eqx.Module):
     x0: jax.Array
     scale: jax.Array
     log: bool = eqx.field(static=True)
-    unit: jax.Array | None = None
+    unit: jax.Array
 
     def __call__(self, u):
-        if self.unit is not None:
-            u = self.unit * u
+        u = self.unit * u
         if self.log:
             return self.x0 * jnp.exp(u)
         return self.x0 + self.scale * u
@@ -69,7 +68,7 @@ def _transform(x0, log: bool | None) -> _Transform:
         )
     peak = float(np.max(np.abs(np.asarray(x0)), initial=0.0))
     scale = jnp.full(x0.shape, peak if peak > 0 else 1.0, x0.dtype)
-    return _Transform(x0, scale, log)
+    return _Transform(x0, scale, log, jnp.ones_like(x0))
 
 
 # ---------------------------------------------------------------------------

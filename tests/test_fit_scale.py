@@ -1,0 +1,144 @@
+"""pj.fit on many unknowns, against the known truth: every spring constant of a small
+spring cloth (the full-size 32 x 32 fit is in notebooks/fitting.ipynb and
+`python -m particlejax.bench.fitting`), and every rod length of a short chain. The
+data are rollouts of the true scene with Gaussian noise; each fit starts from a
+wrong guess. One compile per fit: the fixtures are module-scoped."""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import particlejax as pj
+from particlejax.bench.fitting import chain_case, cloth_case
+from particlejax.fit import _methods
+
+# A 6 x 6 cloth: 60 structural springs, observed every 0.01 s for 0.6 s (120 steps of 5 ms).
+CLOTH = dict(n=6, seconds=0.6, dt=5e-3, frame=1e-2)
+
+
+def median_error(fitted, truth):
+    fitted, truth = np.asarray(fitted, np.float64), np.asarray(truth, np.float64)
+    return float(np.median(np.abs(fitted - truth) / truth))
+
+
+def cloth_fit(dtype, steps, **options):
+    guess, observed, start, ks_true, sim = cloth_case(**CLOTH)
+    if dtype == jnp.float32:
+        cast = lambda tree: jax.tree.map(
+            lambda x: x.astype(dtype) if jnp.issubdtype(x.dtype, jnp.floating) else x,
+            tree,
+        )
+        guess, observed, start = cast(guess), cast(observed), cast(start)
+    calls = []
+    result = pj.fit(
+        guess,
+        observed,
+        lambda s: s.forces[1].ks,
+        state0=start,
+        steps=steps,
+        method="lbfgs",
+        progress=False,
+        callback=lambda k, scene, loss: calls.append(
+            (k, np.asarray(scene.forces[1].ks), loss)
+        ),
+        **sim,
+        **options,
+    )
+    return result, calls, guess, ks_true
+
+
+@pytest.fixture(scope="module")
+def cloth64():
+    return cloth_fit(jnp.float64, 60, precondition=True)
+
+
+def test_every_spring_constant_of_a_cloth_from_noisy_positions(cloth64):
+    result, calls, guess, ks_true = cloth64
+    assert result.method == "lbfgs" and result.jacobian == "reverse"
+    assert result.preconditioned and result.unknowns == ks_true.size == 60
+    start = median_error(guess.forces[1].ks, ks_true)
+    assert start > 0.1  # the guess (every constant at the mean) is far off
+    assert median_error(result.scene.forces[1].ks, ks_true) <= 0.01
+    # The shear springs and the rest of the scene are untouched.
+    assert np.array_equal(result.scene.forces[2].ks, guess.forces[2].ks)
+    assert np.array_equal(result.scene.mass, guess.mass)
+
+
+def test_callback_sees_every_iteration_in_order(cloth64):
+    result, calls, guess, ks_true = cloth64
+    assert [k for k, _, _ in calls] == list(range(result.steps))
+    np.testing.assert_array_equal([loss for _, _, loss in calls], result.history)
+    np.testing.assert_array_equal(calls[0][1], guess.forces[1].ks)
+    # The fitted scene is the iterate of the lowest loss seen (one of the calls' or
+    # the last update's, which L-BFGS's line search had already evaluated).
+    errors = [median_error(ks, ks_true) for _, ks, _ in calls]
+    assert errors[-1] < 0.25 * errors[0]
+
+
+def test_preconditioning_speeds_the_cloth_fit_up(cloth64):
+    # The same fit, same compiled step (the units are traced leaves), units all
+    # one: after the same number of iterations the error is several times larger.
+    result, calls, _, ks_true = cloth64
+    k = 25
+    plain, plain_calls, _, _ = cloth_fit(jnp.float64, k, precondition=False)
+    assert not plain.preconditioned
+    with_units = median_error(calls[k - 1][1], ks_true)
+    without = median_error(plain_calls[k - 1][1], ks_true)
+    assert with_units < 0.5 * without, (with_units, without)
+
+
+def test_float32_cloth_fit():
+    result, calls, guess, ks_true = cloth_fit(jnp.float32, 60, precondition=True)
+    assert result.scene.forces[1].ks.dtype == jnp.float32
+    assert median_error(result.scene.forces[1].ks, ks_true) <= 0.02
+
+
+def test_hutchinson_estimate_of_the_jacobian_column_norms():
+    # Against the exact diag(J^T J) of a small rollout's positions (jax.jacrev).
+    guess, observed, start, ks_true, sim = cloth_case(3, seconds=0.1, frame=0.02)
+
+    def r(ks):
+        scene = eqx.tree_at(lambda s: s.forces[1].ks, guess, ks)
+        return pj.simulate(scene, start, 0.1, sim["dt"], solver=sim["solver"]).q.ravel()
+
+    ks = jnp.asarray(ks_true)
+    exact = np.sum(np.asarray(jax.jacrev(r)(ks)) ** 2, axis=0)
+    estimate = _methods.column_norms(r, ks, jax.random.PRNGKey(0), 400)
+    np.testing.assert_allclose(estimate, exact, rtol=0.25)
+    assert np.ptp(np.log(exact)) > 1  # the columns differ: the test can fail
+
+
+@pytest.fixture(scope="module")
+def chain5():
+    guess, observed, start, lengths = chain_case(5)
+    result = pj.fit(
+        guess,
+        observed,
+        lambda s: s.constraints[0].length,
+        state0=start,
+        dt=1e-3,
+        steps=20,
+        progress=False,
+    )
+    return result, guess, lengths
+
+
+def test_every_rod_length_of_a_chain_from_noisy_motion(chain5):
+    result, guess, lengths = chain5
+    assert result.method == "levenberg-marquardt" and not result.preconditioned
+    assert median_error(guess.constraints[0].length, lengths) == pytest.approx(0.4)
+    assert median_error(result.scene.constraints[0].length, lengths) <= 0.01
+    assert result.converged
+
+
+def test_precondition_is_checked():
+    guess, observed, start, _ = chain_case(2, seconds=0.1)
+    select = lambda s: s.constraints[0].length
+    with pytest.raises(ValueError, match="precondition: Levenberg-Marquardt"):
+        pj.fit(guess, observed, select, state0=start, dt=1e-3, precondition=True)
+    with pytest.raises(TypeError, match="precondition: expected"):
+        pj.fit(guess, observed, select, state0=start, dt=1e-3, precondition="yes")
+    with pytest.raises(TypeError, match="callback: expected a function"):
+        pj.fit(guess, observed, select, state0=start, dt=1e-3, callback=3)
