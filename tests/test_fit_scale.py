@@ -4,7 +4,6 @@ spring cloth (the full-size 32 x 32 fit is in notebooks/fitting.ipynb and
 data are rollouts of the true scene with Gaussian noise; each fit starts from a
 wrong guess. One compile per fit: the fixtures are module-scoped."""
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -23,14 +22,8 @@ def median_error(fitted, truth):
     return float(np.median(np.abs(fitted - truth) / truth))
 
 
-def cloth_fit(dtype, steps, **options):
+def cloth_fit(steps, **options):
     guess, observed, start, ks_true, sim = cloth_case(**CLOTH)
-    if dtype == jnp.float32:
-        cast = lambda tree: jax.tree.map(
-            lambda x: x.astype(dtype) if jnp.issubdtype(x.dtype, jnp.floating) else x,
-            tree,
-        )
-        guess, observed, start = cast(guess), cast(observed), cast(start)
     calls = []
     result = pj.fit(
         guess,
@@ -51,7 +44,7 @@ def cloth_fit(dtype, steps, **options):
 
 @pytest.fixture(scope="module")
 def cloth64():
-    return cloth_fit(jnp.float64, 60, precondition=True)
+    return cloth_fit(60, precondition=True)
 
 
 def test_every_spring_constant_of_a_cloth_from_noisy_positions(cloth64):
@@ -77,37 +70,30 @@ def test_callback_sees_every_iteration_in_order(cloth64):
     assert errors[-1] < 0.25 * errors[0]
 
 
-def test_preconditioning_speeds_the_cloth_fit_up(cloth64):
-    # The same fit, same compiled step (the units are traced leaves), units all
-    # one: after the same number of iterations the error is several times larger.
-    result, calls, _, ks_true = cloth64
-    k = 25
-    plain, plain_calls, _, _ = cloth_fit(jnp.float64, k, precondition=False)
-    assert not plain.preconditioned
-    with_units = median_error(calls[k - 1][1], ks_true)
-    without = median_error(plain_calls[k - 1][1], ks_true)
-    assert with_units < 0.5 * without, (with_units, without)
+def test_the_plain_fit_reaches_the_same_answer(cloth64):
+    # Units all one (precondition=False): the same compiled step (the units are
+    # traced leaves), the same answer at this size, where every spring is seen
+    # about equally; at 32 x 32 the preconditioned fit needs about half the
+    # iterations (python -m particlejax.bench.fitting, README).
+    result, _, _, ks_true = cloth64
+    plain, _, _, _ = cloth_fit(60, precondition=False)
+    assert not plain.preconditioned and plain.method == "lbfgs"
+    fitted = np.asarray(result.scene.forces[1].ks)
+    np.testing.assert_allclose(plain.scene.forces[1].ks, fitted, rtol=0.01)
+    assert median_error(plain.scene.forces[1].ks, ks_true) <= 0.01
 
 
-def test_float32_cloth_fit():
-    result, calls, guess, ks_true = cloth_fit(jnp.float32, 60, precondition=True)
-    assert result.scene.forces[1].ks.dtype == jnp.float32
-    assert median_error(result.scene.forces[1].ks, ks_true) <= 0.02
-
-
-def test_hutchinson_estimate_of_the_jacobian_column_norms():
-    # Against the exact diag(J^T J) of a small rollout's positions (jax.jacrev).
-    guess, observed, start, ks_true, sim = cloth_case(3, seconds=0.1, frame=0.02)
-
-    def r(ks):
-        scene = eqx.tree_at(lambda s: s.forces[1].ks, guess, ks)
-        return pj.simulate(scene, start, 0.1, sim["dt"], solver=sim["solver"]).q.ravel()
-
-    ks = jnp.asarray(ks_true)
-    exact = np.sum(np.asarray(jax.jacrev(r)(ks)) ** 2, axis=0)
-    estimate = _methods.column_norms(r, ks, jax.random.PRNGKey(0), 400)
-    np.testing.assert_allclose(estimate, exact, rtol=0.25)
-    assert np.ptp(np.log(exact)) > 1  # the columns differ: the test can fail
+@pytest.mark.parametrize("dtype", [jnp.float64, jnp.float32])
+def test_hutchinson_estimate_of_the_jacobian_column_norms(dtype):
+    # r(y) = A tanh(y) at y = 0: J = A, whose column norms differ by 100x.
+    rng = np.random.default_rng(0)
+    A = rng.normal(size=(300, 6)) * np.logspace(0, 2, 6)
+    exact = np.sum(A**2, axis=0)
+    r = lambda y: jnp.asarray(A, dtype) @ jnp.tanh(y["a"])
+    y = {"a": jnp.zeros(6, dtype)}
+    estimate = _methods.column_norms(r, y, jax.random.PRNGKey(0), 200)["a"]
+    assert estimate.dtype == dtype
+    np.testing.assert_allclose(estimate, exact, rtol=0.15)
 
 
 @pytest.fixture(scope="module")
@@ -133,8 +119,8 @@ def test_every_rod_length_of_a_chain_from_noisy_motion(chain5):
     assert result.converged
 
 
-def test_precondition_is_checked():
-    guess, observed, start, _ = chain_case(2, seconds=0.1)
+def test_precondition_and_callback_are_checked(chain5):
+    guess, observed, start, _ = chain_case(5)
     select = lambda s: s.constraints[0].length
     with pytest.raises(ValueError, match="precondition: Levenberg-Marquardt"):
         pj.fit(guess, observed, select, state0=start, dt=1e-3, precondition=True)

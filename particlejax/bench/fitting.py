@@ -63,19 +63,22 @@ def cloth_case(
     frame: float = 2e-3,
     sigma: float = 1e-3,
     spread: float = 0.3,
+    gravity: float = 0.0,
+    corners: int = 4,
     seed: int = 0,
 ):
     """(guess, observed, start, ks_true, options): every structural spring of an
     n x n spring cloth (`pj.scenes.cloth(n, n, links="springs")`, width 1, mass 1,
     no gravity) its own constant, ks (1 +- spread) uniformly at random, 2 n (n - 1)
     of them in one leaf (`scene.forces[1].ks`; the shear springs, `forces[2]`, keep
-    ks). The four corners are held (infinite mass) and the cloth is released at rest
-    stretched by `stretch` about its centre, so every spring starts strained and
-    the cloth rings as it contracts. Observed every `frame` s for `seconds` with
-    Gaussian noise sigma (of the cloth's size, 1) on every coordinate; rolled out
-    by diffrax.SemiImplicitEuler at dt (options: what `pj.fit` needs to roll out
-    the same way: dt and solver). The guess has every structural constant equal to
-    the truth's mean."""
+    ks). The four corners (or with corners=2 the first row's two) are held
+    (infinite mass) and the cloth is released at rest stretched by `stretch` about
+    its centre, so every spring starts strained and the cloth rings as it
+    contracts; gravity (m/s^2, along -y) is off by default. Observed every `frame`
+    s for `seconds` with Gaussian noise sigma (of the cloth's size, 1) on every
+    coordinate; rolled out by diffrax.SemiImplicitEuler at dt (options: what
+    `pj.fit` needs to roll out the same way: dt and solver). The guess has every
+    structural constant equal to the truth's mean."""
     import diffrax
     import jax
     import jax.numpy as jnp
@@ -83,10 +86,10 @@ def cloth_case(
 
     import particlejax as pj
 
-    cloth, state = pj.scenes.cloth(n, n, links="springs", bend=0.0, ks=ks, g=0.0)
+    cloth, state = pj.scenes.cloth(n, n, links="springs", bend=0.0, ks=ks, g=gravity)
     gravity, springs = cloth.forces
     s = 2 * n * (n - 1)  # structural springs come first (pj.scenes.grid_edges)
-    corners = jnp.asarray([0, n - 1, n * n - n, n * n - 1])
+    corners = jnp.asarray([0, n - 1, n * n - n, n * n - 1][:corners])
     mass = cloth.mass.at[corners].set(jnp.inf)
 
     def scene(k):
