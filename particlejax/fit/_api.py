@@ -99,6 +99,7 @@ class FitResult(tuple):
     def __repr__(self) -> str:
         return (
             f"FitResult(method={self.method!r}, jacobian={self.jacobian!r}, "
+            f"preconditioned={self.preconditioned}, "
             f"reason={self.reason!r}, steps={self.steps}, "
             f"loss={self.history.min():.3e}, grad_norm={self.grad_norm:.3e})"
         )
