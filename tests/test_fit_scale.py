@@ -1,8 +1,10 @@
 """pj.fit on many unknowns, against the known truth: every spring constant of a small
 spring cloth (the full-size 32 x 32 fit is in notebooks/fitting.ipynb and
-`python -m particlejax.bench.fitting`), and every rod length of a short chain. The
-data are rollouts of the true scene with Gaussian noise; each fit starts from a
-wrong guess. One compile per fit: the fixtures are module-scoped."""
+`python -m particlejax.bench.fitting`). The data are a rollout of the true scene
+with Gaussian noise; the fit starts from a wrong guess; one compile for the file
+(module-scoped fixture). The rod lengths of a chain (every length 40% off, noisy
+motion) are test_fit.py's test_recovers_every_rod_length_of_a_chain_from_noisy_motion;
+the 16-link one is in the notebook and the bench."""
 
 import jax
 import jax.numpy as jnp
@@ -10,7 +12,7 @@ import numpy as np
 import pytest
 
 import particlejax as pj
-from particlejax.bench.fitting import chain_case, cloth_case
+from particlejax.bench.fitting import cloth_case
 from particlejax.fit import _methods
 
 # A 6 x 6 cloth: 60 structural springs, observed every 0.01 s for 0.6 s (120 steps of 5 ms).
@@ -96,35 +98,15 @@ def test_hutchinson_estimate_of_the_jacobian_column_norms(dtype):
     np.testing.assert_allclose(estimate, exact, rtol=0.15)
 
 
-@pytest.fixture(scope="module")
-def chain5():
-    guess, observed, start, lengths = chain_case(5)
-    result = pj.fit(
-        guess,
-        observed,
-        lambda s: s.constraints[0].length,
-        state0=start,
-        dt=1e-3,
-        steps=20,
-        progress=False,
-    )
-    return result, guess, lengths
-
-
-def test_every_rod_length_of_a_chain_from_noisy_motion(chain5):
-    result, guess, lengths = chain5
-    assert result.method == "levenberg-marquardt" and not result.preconditioned
-    assert median_error(guess.constraints[0].length, lengths) == pytest.approx(0.4)
-    assert median_error(result.scene.constraints[0].length, lengths) <= 0.01
-    assert result.converged
-
-
-def test_precondition_and_callback_are_checked(chain5):
-    guess, observed, start, _ = chain_case(5)
-    select = lambda s: s.constraints[0].length
+def test_precondition_and_callback_are_checked():
+    truth, state0 = pj.scenes.spring()
+    traj = pj.simulate(truth, state0, 0.1, 1e-2)
+    observed = pj.Trajectory(traj.t, traj.q, jnp.full_like(traj.q, jnp.nan))
+    select = lambda s: s.forces[0].ks
+    check = lambda **options: pj.fit(truth, observed, select, state0=state0, **options)
     with pytest.raises(ValueError, match="precondition: Levenberg-Marquardt"):
-        pj.fit(guess, observed, select, state0=start, dt=1e-3, precondition=True)
+        check(precondition=True)  # one unknown: Levenberg-Marquardt
     with pytest.raises(TypeError, match="precondition: expected"):
-        pj.fit(guess, observed, select, state0=start, dt=1e-3, precondition="yes")
+        check(precondition="yes")
     with pytest.raises(TypeError, match="callback: expected a function"):
-        pj.fit(guess, observed, select, state0=start, dt=1e-3, callback=3)
+        check(callback=3)

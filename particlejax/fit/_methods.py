@@ -18,7 +18,10 @@ p, forward. Levenberg-Marquardt solves the damped Gauss-Newton step
     [J; sqrt(lam) D] delta = [-r; 0]   (least squares, lineax QR),  D^2 = diag(J^T J),
 
 so it uses the curvature J^T J that L-BFGS must learn from many gradients: on a
-least-squares loss it converges in a handful of iterations.
+least-squares loss it converges in a handful of iterations. Where there are too
+many unknowns for a Jacobian, L-BFGS starts from the diagonal of J^T J instead
+(`precondition`: Hutchinson's estimate from a few vjps, at the guess), so that
+unknowns the data see strongly and weakly converge together.
 """
 
 from __future__ import annotations
