@@ -18,7 +18,10 @@ p, forward. Levenberg-Marquardt solves the damped Gauss-Newton step
     [J; sqrt(lam) D] delta = [-r; 0]   (least squares, lineax QR),  D^2 = diag(J^T J),
 
 so it uses the curvature J^T J that L-BFGS must learn from many gradients: on a
-least-squares loss it converges in a handful of iterations.
+least-squares loss it converges in a handful of iterations. Where there are too
+many unknowns for a Jacobian, L-BFGS starts from the diagonal of J^T J instead
+(`precondition`: Hutchinson's estimate from a few vjps, at the guess), so that
+unknowns the data see strongly and weakly converge together.
 """
 
 from __future__ import annotations
@@ -349,3 +352,62 @@ lm_step = eqx.filter_jit(_lm_step)
 # unknowns, state and data have a leading axis of fits).
 lm_step_each = eqx.filter_jit(eqx.filter_vmap(_lm_step, in_axes=(None, 0, 0, 0, None)))
 lm_init_each = eqx.filter_vmap(lm_init, in_axes=(None, 0, 0))
+
+
+# ---------------------------------------------------------------------------
+# Diagonal preconditioning for the gradient methods.
+
+# Hutchinson samples (one vjp each) for the sensitivities, and the most a unit may
+# differ from the median one: a number the data hardly see is not sent across the
+# parameter space by a tiny curvature estimate.
+PRECONDITION_SAMPLES = 4
+UNIT_RANGE = (1e-2, 1e1)
+
+
+def column_norms(r, y, key, samples: int):
+    """diag(J^T J) for J = dr/dy at y, the same pytree as y, by Hutchinson's
+    estimator: for z with independent +-1 entries, E[(J^T z)_k^2] = sum_r J_rk^2.
+    One evaluation of r, then `samples` vjps (one at a time: each holds only the
+    rollout's checkpoints). r: y -> (R,); non-finite rows count as 0."""
+    res, pull = jax.vjp(r, y)
+    res = jnp.where(jnp.isfinite(res), res, 0.0)
+
+    def one(k):
+        z = jax.random.rademacher(k, res.shape, res.dtype)
+        return jax.tree.map(jnp.square, pull(z)[0])
+
+    total = jax.lax.map(one, jax.random.split(key, samples))
+    return jax.tree.map(lambda x: jnp.mean(x, axis=0), total)
+
+
+@eqx.filter_jit
+def _sensitivities(problem: _Problem, u, data, key, samples: int):
+    """`column_norms` of the residuals r(params) at u, one array per fitted leaf."""
+    states = problem.free_states(u, data)
+    r = lambda p: problem.residuals(p, *states, data)
+    return column_norms(r, u["params"], key, samples)
+
+
+def precondition(problem: _Problem, u, data, samples: int = PRECONDITION_SAMPLES):
+    """The problem with each fitted number rescaled by its sensitivity, d_k =
+    sum_r (dr_r / du_k)^2 (the Gauss-Newton curvature's diagonal): unit_k =
+    sqrt(median(d) / d_k), clipped to UNIT_RANGE. In the rescaled variables the
+    diagonal of J^T J is about constant, which L-BFGS (whose curvature model starts
+    from a multiple of the identity) needs when the unknowns' effects on the data
+    differ by orders of magnitude (the stiff springs of a cloth against its slack
+    ones). The free states keep their scaling."""
+    d = _sensitivities(problem, u, data, jax.random.PRNGKey(0), samples)
+    flat = np.concatenate([np.asarray(x).reshape(-1) for x in d])
+    ref = float(np.median(flat[flat > 0])) if np.any(flat > 0) else 1.0
+    lo, hi = UNIT_RANGE
+    transforms = tuple(
+        dataclasses.replace(
+            tr,
+            unit=jnp.asarray(
+                np.clip(np.sqrt(ref / np.maximum(np.asarray(x), ref * lo**2)), lo, hi),
+                tr.x0.dtype,
+            ),
+        )
+        for tr, x in zip(problem.transforms, d, strict=True)
+    )
+    return dataclasses.replace(problem, transforms=transforms)

@@ -30,18 +30,22 @@ from ..state import State
 
 
 class _Transform(eqx.Module):
-    """x = exp(u) * x0 (log-space, for positive leaves) or x = x0 + scale * u.
+    """x = exp(unit u) x0 (log-space, for positive leaves) or x = x0 + scale unit u.
 
     Both make u = 0 the initial guess and one unit of u a relative change of order
     one, so a single learning rate (or L-BFGS's first step) suits every leaf,
-    whatever its physical units.
+    whatever its physical units. unit (x0's shape, ones unless preconditioned)
+    rescales each number by its own sensitivity, so that the loss curves about
+    as much along every u (a diagonal preconditioner, see `_methods.precondition`).
     """
 
     x0: jax.Array
     scale: jax.Array
     log: bool = eqx.field(static=True)
+    unit: jax.Array
 
     def __call__(self, u):
+        u = self.unit * u
         if self.log:
             return self.x0 * jnp.exp(u)
         return self.x0 + self.scale * u
@@ -64,7 +68,7 @@ def _transform(x0, log: bool | None) -> _Transform:
         )
     peak = float(np.max(np.abs(np.asarray(x0)), initial=0.0))
     scale = jnp.full(x0.shape, peak if peak > 0 else 1.0, x0.dtype)
-    return _Transform(x0, scale, log)
+    return _Transform(x0, scale, log, jnp.ones_like(x0))
 
 
 # ---------------------------------------------------------------------------
