@@ -41,6 +41,21 @@ SLOW = (
     "test_driven.py::test_drive_work_balances_energy_tether_and_hoop",
     "test_io.py::test_streamed_rollout_is_simulate_for_any_whole_t1",
     "test_reliability.py::test_empty_constraint_blocks_at_every_rollout_entry_point",
+    # Over ~17 s of CPU each (a per-test CPU clock, `time.process_time`, this
+    # session): the README's command stays under 10 minutes on 2 cores.
+    "test_io.py::test_saved_multipliers_survive_a_file",
+    "test_fit.py::test_recovers_every_rod_length_of_a_chain_from_noisy_motion",
+    "test_fit.py::test_auto_chooses_its_solver_before_the_trace",
+    "test_scenes.py::test_beads_stay_on_their_wires",
+    "test_implicit.py::test_first_order_against_the_exact_motion",
+    "test_implicit.py::test_spring_cloth_at_frame_rate_pins_exact_where_rk4_blows_up",
+    "test_reliability.py::test_a_scene_of_a_new_shape_compiles_its_check_and_its",
+    "test_multipliers.py::test_cg_preconditioned_by_chain_runs_takes_fewer_iteration",
+    "test_gradients.py::test_gradient_with_respect_to_rod_length_from_a_fixed_state",
+    # The three share one 6x6 cloth fit (~35 s): one run pays for it.
+    "test_fit_scale.py::test_every_spring_constant_of_a_cloth_from_noisy_positions",
+    "test_fit_scale.py::test_callback_sees_every_iteration_in_order",
+    "test_fit_scale.py::test_the_plain_fit_reaches_the_same_answer",
 )
 
 

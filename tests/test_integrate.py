@@ -81,7 +81,7 @@ def test_constraint_forces_do_no_work_on_a_fixed_wire():
         (diffrax.Heun(), None),
         (diffrax.Tsit5(), diffrax.PIDController(rtol=1e-10, atol=1e-10)),
         (diffrax.Dopri8(), diffrax.PIDController(rtol=1e-10, atol=1e-10)),
-        (diffrax.Kvaerno5(), diffrax.PIDController(rtol=1e-8, atol=1e-8)),
+        # Implicit (fixed steps: the tolerances of the dtype); adaptive is above.
         (diffrax.Kvaerno5(), None),
     ],
     ids=[
@@ -90,7 +90,6 @@ def test_constraint_forces_do_no_work_on_a_fixed_wire():
         "Heun",
         "Tsit5-PID",
         "Dopri8-PID",
-        "Kvaerno5-PID",
         "Kvaerno5",
     ],
 )

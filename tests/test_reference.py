@@ -5,6 +5,7 @@ import diffrax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from scipy.integrate import solve_ivp
 from scipy.special import ellipk
 
 import particlejax as pj
@@ -125,7 +126,16 @@ def test_convergence_order(solver, order, dts):
 
 def test_rk4_convergence_order_on_the_constrained_pendulum():
     scene, state0 = pj.scenes.pendulum(angle=1.0)
-    ref = pj.simulate(scene, state0, 1.0, 1e-4, save_every=10**6).q[-1, 1]
+    # The exact motion: theta'' = -g sin(theta) (length 1), by scipy at 1e-13.
+    exact = solve_ivp(
+        lambda t, y: [y[1], -9.81 * np.sin(y[0])],
+        (0.0, 1.0),
+        [1.0, 0.0],
+        method="DOP853",
+        rtol=1e-13,
+        atol=1e-13,
+    ).y[0, -1]
+    ref = np.array([np.sin(exact), -np.cos(exact)])
     dts = [4e-3, 2e-3, 1e-3]  # asymptotic: the feedback's rate sqrt(ks) ~ 32 / s
     errors = [
         float(
