@@ -406,6 +406,27 @@ def _lean_solvers():
 # with the number of steps.
 SEGMENT_STEPS = 16
 
+# A small scene's step is a hundred-odd kernels of a few numbers each, and what it
+# costs is their dispatch: XLA's CPU runtime runs a loop body's kernels inline only
+# when every buffer of that body is small, and reverse mode puts the stacked
+# residuals of a segment's steps in the loop bodies, which then run through its
+# thread pool (several times the forward cost per kernel, measured by
+# particlejax.bench.gradients). For states of at most this many numbers (q and v
+# together: an 8-link chain has 36) the step runs as its own computation, a
+# lax.cond on `alive`, whose kernels run inline, and under jax.checkpoint, so the
+# reverse pass stores one state per step, not the step's intermediates, and
+# recomputes each step just before its transpose. Larger states (a 10x10 cloth)
+# are limited by arithmetic, which the recomputation would only add to.
+ISOLATED_MAX_SIZE = 256
+
+
+def _isolated(y0) -> bool:
+    """Whether a fixed-step rollout from y0 runs each step isolated (see
+    ISOLATED_MAX_SIZE): on CPU, where a cond costs no device-to-host copy of its
+    predicate, for states of at most ISOLATED_MAX_SIZE numbers."""
+    size = sum(x.size for x in jax.tree.leaves(y0))
+    return jax.default_backend() == "cpu" and size <= ISOLATED_MAX_SIZE
+
 
 def _scan_steps(step, carry, t0s, t1s):
     """`step` over the steps t0s[k] -> t1s[k], shape (K,), as one lax.scan; for K >
@@ -436,9 +457,10 @@ def _fixed_steps(terms, solver, y0, ts, save_every, n_save, n_steps):
     rows are the ends of segments of save_every steps (an outer lax.scan), each
     segment an inner lax.scan under jax.checkpoint. After the first state out of
     range the loop stops: that state is the last row, later rows are inf. Stopped
-    steps are not skipped but recomputed from y0 and discarded (a `where` on both
-    sides: a cond per step costs more, and under vmap runs both branches anyway),
-    which keeps their cotangents finite.
+    steps are recomputed from y0 and discarded (a `where` on both sides), which
+    keeps their cotangents finite; a small state's step is a lax.cond on `alive`
+    besides (ISOLATED_MAX_SIZE), which skips them unless vmap batches the cond
+    into both branches.
     """
     t_end = ts[-1]
     floor = t_end
@@ -450,14 +472,27 @@ def _fixed_steps(terms, solver, y0, ts, save_every, n_save, n_steps):
     state0 = solver.init(terms, t0s[0], t1s[0], y0, None)
     select = lambda p, a, b: jax.tree.map(lambda a, b: jnp.where(p, a, b), a, b)
 
+    def advance(y, state, t0, t1):
+        y1, _, _, state1, _ = solver.step(terms, t0, t1, y, None, state, False)
+        return y1, state1
+
+    isolated = _isolated(y0)
+
     def step(carry, t0, t1):
         y, state, alive, t_stop, taken = carry
         y_in, state_in = select(alive, (y, state), (y0, state0))
-        y1, _, _, state1, _ = solver.step(terms, t0, t1, y_in, None, state_in, False)
+        if isolated:
+            keep = lambda y, state, t0, t1: (y, state)
+            y1, state1 = jax.lax.cond(alive, advance, keep, y_in, state_in, t0, t1)
+        else:
+            y1, state1 = advance(y_in, state_in, t0, t1)
         y1, state1 = select(alive, (y1, state1), (y, state))
         stops = alive & _nonfinite(t1, y1, None)
         taken = taken + alive.astype(taken.dtype)
         return y1, state1, alive & ~stops, jnp.where(stops, t1, t_stop), taken
+
+    if isolated:
+        step = jax.checkpoint(step)
 
     @jax.checkpoint
     def segment(carry, tt):

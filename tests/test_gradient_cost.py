@@ -1,0 +1,118 @@
+"""What the reverse pass of a fixed-step rollout stores and runs, by deterministic
+proxies (the jaxpr of value-and-grad), not by timings (those are
+particlejax.bench.gradients'): a small scene's reverse pass stacks one state per
+step, not the step's intermediates, and runs each step as its own computation (a
+cond); a large one keeps the plain loop; the two give the same gradient.
+"""
+
+import equinox as eqx
+import jax
+import jax.extend
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import particlejax as pj
+from particlejax import integrate
+
+STEPS, SAVE_EVERY, DT = 40, 20, 1e-3
+
+
+def _loss(scene, state0):
+    diff, static = eqx.partition((scene, state0), eqx.is_inexact_array)
+
+    def loss(diff):
+        sc, s0 = eqx.combine(diff, static)
+        traj = pj.simulate(sc, s0, STEPS * DT, DT, save_every=SAVE_EVERY)
+        return jnp.mean(traj.q[:, 1:] ** 2)
+
+    return loss, diff
+
+
+def _subjaxprs(params):
+    for value in params.values():
+        for x in value if isinstance(value, tuple | list) else (value,):
+            if isinstance(x, jax.extend.core.ClosedJaxpr):
+                yield x.jaxpr
+            elif isinstance(x, jax.extend.core.Jaxpr):
+                yield x
+
+
+def _eqns(jaxpr):
+    for eqn in jaxpr.eqns:
+        yield eqn
+        for sub in _subjaxprs(eqn.params):
+            yield from _eqns(sub)
+
+
+def _stacked_per_step(jaxpr) -> int:
+    """The most arrays any scan over steps stacks (its ys: residuals of reverse
+    mode, or the saved rows)."""
+    most = 0
+    for eqn in _eqns(jaxpr):
+        if eqn.primitive.name == "scan":
+            most = max(most, len(eqn.outvars) - eqn.params["num_carry"])
+    return most
+
+
+def _conds(jaxpr) -> int:
+    """The conds inside loops over steps (scans)."""
+    return sum(
+        sub.primitive.name == "cond"
+        for eqn in _eqns(jaxpr)
+        if eqn.primitive.name == "scan"
+        for sub in _eqns(eqn.params["jaxpr"].jaxpr)
+    )
+
+
+@pytest.fixture(scope="module")
+def chain():
+    """The value-and-grad jaxpr of a 3-link chain's rollout (a small state, as the
+    8-link chain's, at a third of the compile time)."""
+    loss, diff = _loss(*pj.scenes.chain(3))
+    return loss, diff, jax.make_jaxpr(jax.value_and_grad(loss))(diff).jaxpr
+
+
+def test_small_scene_reverse_pass_stacks_states_not_intermediates(chain):
+    """An RK4 step of the chain has over a hundred intermediates that reverse mode
+    would stack per step; isolated, it stacks the carry (state, solver state,
+    flags): one array per leaf."""
+    _, _, jaxpr = chain
+    assert jax.default_backend() != "cpu" or _stacked_per_step(jaxpr) <= 8
+    assert jax.default_backend() != "cpu" or _conds(jaxpr) >= 1
+
+
+def test_isolated_steps_give_the_plain_loops_gradient(chain, monkeypatch):
+    loss, diff, _ = chain
+    value, grad = jax.jit(jax.value_and_grad(loss))(diff)
+    monkeypatch.setattr(integrate, "ISOLATED_MAX_SIZE", 0)
+    jax.clear_caches()
+    jaxpr = jax.make_jaxpr(jax.value_and_grad(loss))(diff).jaxpr
+    assert _conds(jaxpr) == 0 and _stacked_per_step(jaxpr) > 50
+    plain_value, plain_grad = jax.jit(jax.value_and_grad(loss))(diff)
+    np.testing.assert_allclose(value, plain_value, rtol=1e-13)
+    for a, b in zip(jax.tree.leaves(grad), jax.tree.leaves(plain_grad), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-13)
+
+
+def test_large_state_keeps_the_plain_loop():
+    """A 10x10 cloth's state (600 numbers) is past ISOLATED_MAX_SIZE: no cond, and
+    the forward rollout's jaxpr is the plain scan."""
+    loss, diff = _loss(*pj.scenes.cloth(10, 10))
+    assert _conds(jax.make_jaxpr(loss)(diff).jaxpr) == 0
+
+
+def test_isolated_steps_stop_at_a_blow_up_as_the_plain_loop(monkeypatch):
+    """The cond skips the steps after the first non-finite state; the rows, the
+    time reached and the code are the plain loop's."""
+    scene, state0 = pj.scenes.chain(2)
+    scene = eqx.tree_at(lambda s: s.forces[0].g, scene, jnp.array([0.0, -1e305]))
+    run = lambda: pj.simulate(scene, state0, 0.04, 1e-3, save_every=10, throw=False)
+    isolated = run()
+    monkeypatch.setattr(integrate, "ISOLATED_MAX_SIZE", 0)
+    jax.clear_caches()
+    plain = run()
+    assert int(isolated.status.code) == int(plain.status.code) != 0
+    assert float(isolated.status.t) == float(plain.status.t)
+    np.testing.assert_array_equal(isolated.q, plain.q)
+    assert not np.all(np.isfinite(isolated.q))
