@@ -18,7 +18,8 @@ For each case and number of steps T, one fresh subprocess per mode measures
 - grad: jit(value_and_grad(loss)) with respect to every float leaf of the scene
   and the initial state (for mjx: the initial qpos and qvel), through
   `pj.simulate`'s default reverse pass (fixed steps: segments of save_every steps
-  under jax.checkpoint, `particlejax.integrate._fixed_steps`);
+  under jax.checkpoint, `particlejax.integrate._fixed_steps`; a small state's
+  steps each a cond of their own under jax.checkpoint, `ISOLATED_MAX_SIZE`);
 - diffrax (with --diffrax): the same gradient through
   diffrax.RecursiveCheckpointAdjoint, the path an explicit adjoint= takes;
 
