@@ -67,9 +67,9 @@ def _conds(jaxpr) -> int:
 
 @pytest.fixture(scope="module")
 def chain():
-    """The value-and-grad jaxpr of a 3-link chain's rollout (a small state, as the
-    8-link chain's, at a third of the compile time)."""
-    loss, diff = _loss(*pj.scenes.chain(3))
+    """The value-and-grad jaxpr of a 2-link chain's rollout (a small state, as the
+    8-link chain's, at a fraction of the compile time)."""
+    loss, diff = _loss(*pj.scenes.chain(2))
     return loss, diff, jax.make_jaxpr(jax.value_and_grad(loss))(diff).jaxpr
 
 
