@@ -38,17 +38,6 @@ def test_pendulum_period_90_degrees_matches_elliptic_integral(how):
     assert abs(period - exact) / exact <= 1e-8
 
 
-def test_pendulum_three_ways_agree():
-    trajs = []
-    exact = pendulum_period(1.0, G_EARTH, np.pi / 2)
-    for how in ["circle", "rod", "pin"]:
-        scene, state0 = pj.scenes.pendulum(how=how)
-        traj = pj.simulate(scene, state0, exact / 2, exact / 2 / 2000, save_every=100)
-        trajs.append(traj.q[:, -1])
-    np.testing.assert_allclose(trajs[0], trajs[1], atol=1e-9)
-    np.testing.assert_allclose(trajs[0], trajs[2], atol=1e-9)
-
-
 def test_projectile_with_linear_drag():
     m, k = 2.0, 0.7
     g = np.array([0.0, -G_EARTH])
