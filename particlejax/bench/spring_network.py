@@ -75,7 +75,7 @@ def particlejax_run(size, steps, dtype):
 def jax_md_run(size, steps, dtype):
     """(run, compile seconds), or None when jax-md does not import."""
     try:
-        from jax_md import energy, quantity, simulate, space
+        from jax_md import energy, simulate, space
     except ImportError:
         return None
     import jax
@@ -100,8 +100,6 @@ def jax_md_run(size, steps, dtype):
         state = state.set(momentum=jnp.zeros_like(R))  # at rest, as particlejax
         state = jax.lax.fori_loop(0, steps, lambda _, s: apply(s), state)
         return state.position
-
-    del quantity
 
     def run():
         return jax.block_until_ready(rollout(R))
