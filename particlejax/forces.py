@@ -129,6 +129,16 @@ class Springs(Force):
     ks: stiffness >= 0, shape (s,) or (). kd: damping >= 0, shape (s,) or ().
     A spring whose ends coincide has no direction and pushes nothing (finite, and
     so is its derivative).
+
+    incidence: built from i and j at construction, shape (degree, m) with m =
+    max(i, j) + 1: column p lists the spring ends at particle p (k for spring k's
+    i end, s + k for its j end, 2 s for an empty slot), so the forces are summed
+    per particle by `degree` gathers instead of a scatter-add, which XLA's CPU
+    back end runs serially. None (the scatter-add) when i or j are traced at
+    construction, or when the table would pad the 2 s ends by more than about 2x
+    (one particle with many springs). Rebuild a Springs (do not `eqx.tree_at` its
+    i or j) to change its topology: `check` refuses a table that no longer
+    matches.
     """
 
     i: Int[Array, " s"]
@@ -136,6 +146,7 @@ class Springs(Force):
     rest: Float[Array, " s"]
     ks: Float[Array, " s"]
     kd: Float[Array, " s"]
+    incidence: Int[Array, "degree m"] | None
 
     def __init__(self, i, j, rest, ks, kd=0.0):
         self.i = _checks.as_index("Springs.i", i)
@@ -148,6 +159,8 @@ class Springs(Force):
         self.rest = _checks.per_element("Springs.rest", rest, s, "springs")
         self.ks = _checks.per_element("Springs.ks", ks, s, "springs")
         self.kd = _checks.per_element("Springs.kd", kd, s, "springs")
+        table = _incidence(_checks.values(self.i), _checks.values(self.j))
+        self.incidence = None if table is None else _checks.to_device(table)
 
     def _extension(self, q):
         l = q[self.i] - q[self.j]
@@ -156,10 +169,29 @@ class Springs(Force):
         return l, length, unit
 
     def force(self, t, q, v, mass):
-        _, length, unit = self._extension(q)
-        rate = jnp.sum((v[self.i] - v[self.j]) * unit, axis=-1)
-        f = -(self.ks * (length - self.rest) + self.kd * rate)[:, None] * unit
-        return jnp.zeros_like(q).at[self.i].add(f).at[self.j].add(-f)
+        n, d = q.shape
+        # q and v gathered together: one gather per end instead of two.
+        ends = jnp.concatenate([q, v], axis=-1)
+        ends = ends[self.i] - ends[self.j]
+        l, l_dot = ends[:, :d], ends[:, d:]
+        sq = jnp.sum(l * l, axis=-1)
+        inverse = jax.lax.rsqrt(jnp.where(sq > 0, sq, 1.0))  # 1 / |l|, 1 at l = 0
+        length = sq * inverse  # |l|, with a zero derivative at l = 0
+        rate = jnp.sum(l_dot * l, axis=-1) * inverse
+        f = (-(self.ks * (length - self.rest) + self.kd * rate) * inverse)[:, None] * l
+        if self.incidence is None:
+            return jnp.zeros_like(q).at[self.i].add(f).at[self.j].add(-f)
+        m = self.incidence.shape[1]
+        if m > n:
+            raise ValueError(
+                f"Springs.i: particle index {m - 1} out of range for a scene of "
+                f"{n} particles"
+            )
+        by_end = jnp.concatenate([f, -f, jnp.zeros((1, d), f.dtype)])
+        total = by_end[self.incidence[0]]
+        for slot in self.incidence[1:]:  # the table's rows: the largest degree
+            total = total + by_end[slot]
+        return jnp.concatenate([total, jnp.zeros((n - m, d), f.dtype)])
 
     def potential(self, q, mass):
         _, length, _ = self._extension(q)
@@ -175,6 +207,51 @@ class Springs(Force):
             raise ValueError(
                 f"Springs: spring {k} joins particle {int(self.i[k])} to itself"
             )
+        table = None if self.incidence is None else _checks.values(self.incidence)
+        if i is not None and j is not None and table is not None:
+            if not _lists_ends(table, i, j):
+                raise ValueError(
+                    "Springs.incidence: does not match Springs.i and Springs.j (were "
+                    "they replaced with eqx.tree_at?); build a new pj.Springs(i, j, "
+                    "...) for a new topology"
+                )
+
+
+def _incidence(i: np.ndarray | None, j: np.ndarray | None) -> np.ndarray | None:
+    """The spring ends at each particle, shape (degree, max(i, j) + 1): entry
+    [r, p] is k for spring k's i end at p, s + k for its j end, 2 s when p has
+    fewer than r + 1 ends. None when i or j are traced (no values to build from)
+    or when the table would be more than about twice the 2 s ends it lists."""
+    if i is None or j is None or i.size == 0:
+        return None
+    s = i.size
+    ends = np.concatenate([i, j]).astype(np.int64)
+    order = np.argsort(ends, kind="stable")
+    sorted_ends = ends[order]
+    m = int(sorted_ends[-1]) + 1
+    counts = np.bincount(sorted_ends, minlength=m)
+    degree = int(counts.max())
+    if degree * m > 2 * (2 * s + m):
+        return None
+    first = np.cumsum(counts) - counts  # where each particle's ends begin
+    rank = np.arange(2 * s) - first[sorted_ends]
+    table = np.full((degree, m), 2 * s, np.int32)
+    table[rank, sorted_ends] = order
+    return table
+
+
+def _lists_ends(table: np.ndarray, i: np.ndarray, j: np.ndarray) -> bool:
+    """Whether `table` (an `_incidence`) lists every end of springs (i, j) once, in
+    its particle's column."""
+    ends = np.concatenate([i, j])
+    listed = table < ends.size
+    entries = table[listed]
+    column = np.broadcast_to(np.arange(table.shape[1]), table.shape)[listed]
+    return (
+        entries.size == ends.size
+        and np.array_equal(np.sort(entries), np.arange(ends.size))
+        and np.array_equal(ends[entries], column)
+    )
 
 
 class NBodyGravity(Force):
