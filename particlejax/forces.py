@@ -174,11 +174,10 @@ class Springs(Force):
         ends = jnp.concatenate([q, v], axis=-1)
         ends = ends[self.i] - ends[self.j]
         l, l_dot = ends[:, :d], ends[:, d:]
-        sq = jnp.sum(l * l, axis=-1)
-        inverse = jax.lax.rsqrt(jnp.where(sq > 0, sq, 1.0))  # 1 / |l|, 1 at l = 0
-        length = sq * inverse  # |l|, with a zero derivative at l = 0
-        rate = jnp.sum(l_dot * l, axis=-1) * inverse
-        f = (-(self.ks * (length - self.rest) + self.kd * rate) * inverse)[:, None] * l
+        length = safe_norm(l)
+        unit = l * (1.0 / jnp.where(length > 0, length, 1.0))[:, None]
+        rate = jnp.sum(l_dot * unit, axis=-1)
+        f = -(self.ks * (length - self.rest) + self.kd * rate)[:, None] * unit
         if self.incidence is None:
             return jnp.zeros_like(q).at[self.i].add(f).at[self.j].add(-f)
         m = self.incidence.shape[1]

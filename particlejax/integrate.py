@@ -25,6 +25,7 @@ import numpy as np
 import optimistix as optx
 
 from . import _checks
+from .caches import once_per
 from .diagnostics import (
     blame_blowup,
     block_values,
@@ -757,11 +758,15 @@ def _plan(
         a = _checks.values(x)
         if a is not None and not np.all(np.isfinite(a)):
             raise ValueError(f"{name}: must be finite, got {a}")
-    state0 = _check_on_manifold(scene, state0, manifold_tol, t0)
+    state0 = once_per(
+        (scene, state0),
+        ("on manifold", manifold_tol, t0),
+        lambda: _check_on_manifold(scene, state0, manifold_tol, t0),
+    )
     solver = RK4() if solver is None else solver
     _check_driven(scene, solver)
     if isinstance(solver, diffrax.SemiImplicitEuler):
-        _check_separable(scene, state0)
+        once_per((scene, state0), "separable", lambda: _check_separable(scene, state0))
     controller = stepsize_controller
     # Times as arrays of the state's float type, not Python floats.
     time = lambda x: jnp.asarray(x, dtype=jnp.result_type(float))

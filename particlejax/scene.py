@@ -11,6 +11,7 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from . import _checks
+from .caches import once_per
 from .constraints import Constraint, OnCircle, OnSurface, Pin, Rod
 from .forces import Force
 from .multipliers import Auto, Baumgarte, MultiplierSolver, Structure, analyse
@@ -118,27 +119,38 @@ class Scene(eqx.Module):
     def structure(self, d: int) -> Structure | None:
         """The multiplier system's structure in d dimensions (analysed once per
         structure and cached), or None when the particle indices are traced."""
-        return analyse(self.constraints, self.mass, d)
+        return once_per(
+            (self,), ("structure", d), lambda: analyse(self.constraints, self.mass, d)
+        )
 
     def check(self, d: int) -> None:
         """Validate every block, and the multiplier solver, against n particles in
-        d dimensions (ValueError)."""
-        for block in self.forces + self.constraints:
-            block.check(self.n, d)
-        self.multipliers.validate(self.structure(d))
+        d dimensions (ValueError); once per scene object and d."""
+
+        def check():
+            for block in self.forces + self.constraints:
+                block.check(self.n, d)
+            self.multipliers.validate(self.structure(d))
+
+        once_per((self,), ("check", d), check)
 
     def resolved(self, d: int) -> Scene:
         """This scene with its multiplier solver validated and prepared for its
         structure in d dimensions: `Auto` replaced by the solver it picks, a `CG`
         given the sparsity pattern of the system. Every entry point (simulate,
         acceleration, vector_field, project, ensemble, fit) runs the scene it
-        returns; resolving a resolved scene changes nothing."""
-        structure = self.structure(d)
-        self.multipliers.validate(structure)
-        solver = self.multipliers.prepare(structure)
-        if solver is self.multipliers:
-            return self
-        return eqx.tree_at(lambda s: s.multipliers, self, solver)
+        returns; resolving a resolved scene changes nothing. Once per scene object
+        and d."""
+
+        def resolve():
+            structure = self.structure(d)
+            self.multipliers.validate(structure)
+            solver = self.multipliers.prepare(structure)
+            if solver is self.multipliers:
+                return self
+            return eqx.tree_at(lambda s: s.multipliers, self, solver)
+
+        return once_per((self,), ("resolved", d), resolve)
 
     def dimension(self) -> int | None:
         """d as the scene's blocks tell it (a gravity vector, pin points, circle
@@ -161,7 +173,11 @@ class Scene(eqx.Module):
                 f"({self.n}, {state.q.shape[-1]})"
             )
         self.check(state.d)
-        _check_normals(self.constraints, state, t)
+        normals = lambda: _check_normals(self.constraints, state, t)
+        if t is None or isinstance(t, (int, float)):
+            once_per((self, state), ("normals", t), normals)
+        else:
+            normals()  # an array t: its identity does not fix its value
 
 
 def _check_pins_once(constraints) -> None:
