@@ -265,3 +265,17 @@ def test_drift_chart_draws_each_run_in_its_panel():
     lines = _drawn(coarse)
     assert len(lines) == 1
     _assert_line(lines, "ks=0, kd=0 (blew up)", [0.0, 1.0, 2.0], [1e-7, 1e-4, 1e-1])
+
+
+def test_call_overhead_bench_times_each_column(tmp_path):
+    import json
+
+    from particlejax.bench import call_overhead
+
+    out = tmp_path / "overhead.json"
+    assert call_overhead.main(["--repeats", "1", "--out", str(out)]) == 0
+    result = json.loads(out.read_text())
+    for case in ("chain8", "springs10"):
+        row = result[case]
+        for column in ("same_objects_ms", "new_state_ms", "rollout_only_ms"):
+            assert 0 < row[column] < 60e3
