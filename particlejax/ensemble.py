@@ -39,17 +39,53 @@ def _batch_size(states: State, values) -> int:
     return sizes.pop()
 
 
+# On a CPU a vmapped step of a small scene is a few hundred kernels, each reading
+# and writing whole (b, ...) buffers: past a few dozen members those leave the
+# caches and the step turns memory-bound (README, "Batches and devices", has the
+# figures). So on CPU the batch runs as lax.map over groups of `ENSEMBLE_GROUP`
+# members, vmapped within a group; other back ends vmap the whole batch. None:
+# always the whole batch.
+ENSEMBLE_GROUP: int | None = 32
+
+
+def group_size(b: int, devices: int) -> int:
+    """Members vmapped together: ENSEMBLE_GROUP rounded up to a multiple of the
+    number of devices (each device gets its share of every group), or the whole
+    batch b off CPU, without a group size, or when the batch is no larger. A
+    grouped batch is padded to a multiple of the group (and the padding dropped)."""
+    if ENSEMBLE_GROUP is None or jax.default_backend() != "cpu":
+        return b
+    group = -(-max(ENSEMBLE_GROUP, devices) // devices) * devices
+    return b if b <= group else group
+
+
 @eqx.filter_jit
-def _batched(scene, states, values, vary, batched_states, t1, dt, options):
+def _batched(scene, states, values, vary, batched_states, t1, dt, options, group):
     """The vmapped rollouts, compiled once per scene structure, batch shape, t1, dt
-    and options (a closure made per call would compile on every call)."""
+    and options (a closure made per call would compile on every call). The batch
+    b, a multiple of `group`, is laid out as (group, b / group): axis 0, which the
+    sharding splits over the devices, is vmapped, and axis 1 is a lax.map, so
+    each iteration of the map steps `group` members together (group None: one
+    vmap over the whole batch)."""
 
     def one(state, value):
         member = scene if vary is None else eqx.tree_at(vary, scene, value)
         return simulate(member, state, t1, dt, throw=False, **options)
 
     axes = (0 if batched_states else None, None if values is None else 0)
-    return jax.vmap(one, in_axes=axes)(states, values)
+    if group is None:
+        return jax.vmap(one, in_axes=axes)(states, values)
+    b = states.q.shape[0] if batched_states else jax.tree.leaves(values)[0].shape[0]
+    fold = lambda x: x.reshape((group, b // group) + x.shape[1:])
+    states = jax.tree.map(fold, states) if batched_states else states
+    values = None if values is None else jax.tree.map(fold, values)
+
+    def column(states, values):  # one row of the fold, its members one by one
+        body = lambda sv: one(sv[0] if batched_states else states, sv[1])
+        return jax.lax.map(body, (states if batched_states else None, values))
+
+    traj = jax.vmap(column, in_axes=axes)(states, values)
+    return jax.tree.map(lambda x: x.reshape((b,) + x.shape[2:]), traj)
 
 
 def ensemble(
@@ -99,7 +135,9 @@ def ensemble(
         values = jax.tree_util.tree_map(jnp.asarray, values)
 
     devices = list(jax.devices() if devices is None else devices)
-    pad = -b % len(devices)
+    group = group_size(b, len(devices))
+    group = None if group >= b else group  # None: vmap the whole batch
+    pad = -b % (len(devices) if group is None else group)
 
     def padded(x):
         return jnp.concatenate([x, jnp.repeat(x[-1:], pad, axis=0)]) if pad else x
@@ -123,6 +161,7 @@ def ensemble(
         t1,
         dt,
         simulate_options,
+        group,
     )
     if pad:
         traj = jax.tree_util.tree_map(lambda x: x[:b], traj)
