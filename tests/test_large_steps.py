@@ -277,6 +277,37 @@ def test_loosened_cg_stops_early_and_direct_solvers_stay_exact():
     assert cg.loosened(1e-20).rtol == cg.loosened(1e-20).atol == 1e-20
 
 
+@pytest.mark.parametrize("dtype", [jnp.float64, jnp.float32])
+@pytest.mark.parametrize("m, starts", [(40, 0.15), (300, 0.0)])
+def test_chain_preconditioner_solves_its_tridiagonal(dtype, m, starts):
+    # The CG's chain preconditioner (recursive doubling, no LAPACK) against
+    # NumPy's dense solve in float64: runs short enough for the written-out
+    # levels (40 rows, many runs) and one run of 300 rows (the scanned levels),
+    # nearly singular (the taut cloth's rows), in both dtypes.
+    from particlejax.multipliers.cg import chain_factor, chain_solve
+
+    rng = np.random.default_rng(3)
+    lower = rng.normal(size=m)
+    lower[0] = 0.0
+    lower[rng.random(m) < starts] = 0.0
+    up = np.concatenate([lower[1:], [0.0]])
+    main = np.abs(lower) + np.abs(up) + 1e-3 * rng.random(m)
+    T = np.diag(main) + np.diag(lower[1:], 1) + np.diag(lower[1:], -1)
+    new = np.flatnonzero(np.concatenate([[True], lower[1:] == 0]))
+    runs = int(np.diff(np.concatenate([new, [m]])).max())
+    eps = float(jnp.finfo(dtype).eps)
+    arr = lambda x: jnp.asarray(x, dtype)
+    factor = jax.jit(chain_factor, static_argnums=3)(
+        arr(lower), arr(main), arr(eps * main), runs
+    )
+    r = rng.normal(size=m)
+    x = np.asarray(jax.jit(chain_solve)(factor, arr(r)), np.float64)
+    assert x.dtype == np.float64 and factor.d.dtype == dtype
+    want = np.linalg.solve(T, r)
+    error = np.abs(x - want).max() / np.abs(want).max()
+    assert error < (1e-9 if dtype == jnp.float64 else 3e-2), error
+
+
 def test_cli_runs_the_rod_cloth_with_fast_projection_by_default():
     from particlejax import cli
 

@@ -10,6 +10,7 @@ import jax
 import jax.numpy as jnp
 import lineax as lx
 import numpy as np
+from jaxtyping import Array, Float
 
 from .base import Info, MultiplierSolver
 from .regularisation import regularisation
@@ -100,25 +101,22 @@ class CG(MultiplierSolver):
             )
         else:
             pattern = self.pattern
-            A = pattern.values(jac, w)
-            diag = jnp.sum(jnp.where(pattern.diagonal, A, 0.0), axis=1)
+            A = pattern.columns(jac, w)
+            diag = pattern.pick(A, pattern.diagonal)
             D = jnp.where(diag > 0, diag, 1.0)
-            product = lambda x: jnp.sum(A * x[pattern.nbr], axis=1)
-            # The chain runs of A (tridiagonal, positive definite) + eps D.
-            upper = jnp.sum(jnp.where(pattern.upper, A, 0.0), axis=1)[:-1]
+            product = lambda x: pattern.product(A, x)
+            # The chain runs of A (tridiagonal, positive definite) + eps D,
+            # factorised once per solve (`chain_factor`).
+            upper = pattern.pick(A, pattern.upper)[:-1]
             zero = jnp.zeros(1, b.dtype)
-            lower, main, upper = jax.lax.stop_gradient(
-                (
-                    jnp.concatenate([zero, upper]),
-                    (1 + eps) * D,
-                    jnp.concatenate([upper, zero]),
+            runs = b.shape[0] if pattern.longest_run is None else pattern.longest_run
+            factor = jax.lax.stop_gradient(
+                chain_factor(
+                    jnp.concatenate([zero, upper]), (1 + eps) * D, eps * D, runs
                 )
             )
             preconditioner = lx.FunctionLinearOperator(
-                lambda r: jax.lax.linalg.tridiagonal_solve(
-                    lower, main, upper, r[:, None]
-                )[:, 0],
-                struct,
+                lambda r: chain_solve(factor, r), struct
             )
 
         op = lx.FunctionLinearOperator(
@@ -159,3 +157,132 @@ class CG(MultiplierSolver):
             refine.result == lx.RESULTS.successful
         )
         return x1 + dx, Info(steps, ok)
+
+
+class ChainFactor(eqx.Module):
+    """T = L diag(d) L^T of a tridiagonal T whose nonzero couplings form chain
+    runs, in the form `chain_solve` applies by recursive doubling.
+
+    d: the pivots, shape (m,). forward[k], backward[k]: the coefficients of
+    level k (shift 2^k) of the doubling for L^-1 and L^-T, shape (levels, m).
+    """
+
+    d: Float[Array, " m"]
+    forward: Float[Array, "levels m"]
+    backward: Float[Array, "levels m"]
+
+
+# Doubling levels written out; any further ones (runs longer than 2^UNROLLED
+# rows: a long rope) run in a scan, so the program has the same size for any m.
+UNROLLED = 5
+
+
+def _behind(x, s, fill):
+    """x[i - s], with fill where i < s (s an int or traced)."""
+    m = x.shape[0]
+    if isinstance(s, int):  # the same ops whether or not s < m
+        return jnp.concatenate([jnp.full((min(s, m),), fill, x.dtype), x])[:m]
+    padded = jnp.concatenate([jnp.full((m,), fill, x.dtype), x])
+    return jax.lax.dynamic_slice(padded, (m - s,), (m,))
+
+
+def _ahead(x, s, fill):
+    """x[i + s], with fill where i + s >= m (s an int or traced)."""
+    m = x.shape[0]
+    if isinstance(s, int):
+        return jnp.concatenate([x, jnp.full((min(s, m),), fill, x.dtype)])[-m:]
+    padded = jnp.concatenate([x, jnp.full((m,), fill, x.dtype)])
+    return jax.lax.dynamic_slice(padded, (s,), (m,))
+
+
+def _levels(runs: int) -> int:
+    """Doubling levels whose window 2^levels covers a run of `runs` rows (at
+    least UNROLLED)."""
+    return max(int(np.ceil(np.log2(max(runs, 1)))), UNROLLED)
+
+
+def _doubling(levels: int, carry, level, xs=None):
+    """carry through level(k, s, carry, x_k) -> (carry, out) for k = 0 ..
+    max(levels, UNROLLED) - 1 and s = 2^k: UNROLLED levels written out (always
+    as many, so the program does not depend on the runs' length; surplus levels
+    change nothing), the rest in a scan (of length 0 when there are none).
+    Returns (carry, outs stacked, or None)."""
+    outs = []
+    for k in range(UNROLLED):
+        carry, out = level(k, 2**k, carry, None if xs is None else xs[k])
+        outs.append(out)
+
+    def step(carry, kx):
+        k, x = kx
+        return level(k, jnp.left_shift(1, k), carry, x)
+
+    ks = jnp.arange(UNROLLED, max(levels, UNROLLED))
+    rest = None if xs is None else xs[UNROLLED:]
+    carry, more = jax.lax.scan(step, carry, (ks, rest))
+    if more is None or not outs:
+        return carry, more
+    stack = lambda more, *outs: jnp.concatenate([jnp.stack(outs), more])
+    return carry, jax.tree.map(stack, more, *outs)
+
+
+def chain_factor(lower, main, floor, runs: int) -> ChainFactor:
+    """The `ChainFactor` of the symmetric tridiagonal T with diagonal `main` and
+    T[i - 1, i] = lower[i] (lower[0] = 0; zero where a new run starts), each
+    shape (m,), positive definite; no run longer than `runs` rows.
+
+    Why not `lax.linalg.tridiagonal_solve`: LAPACK's gtsv refactorises T at
+    every application, a sequential pass that costs a CG iteration's other work
+    several times over on a CPU; here T is factorised once per solve and each
+    application is 2 log2(runs) + 1 elementwise passes.
+
+    The pivots d_i = main_i - lower_i^2 / d_(i-1) are the ratios theta_i /
+    theta_(i-1) of T's leading minors, theta_i = main_i theta_(i-1) - lower_i^2
+    theta_(i-2): prefix products of 2 x 2 matrices, by doubling, each product
+    rescaled (only the ratio matters). Any d > 0 makes L diag(d) L^T positive
+    definite, so pivots below `floor` (shape (m,), round-off on a nearly
+    singular run) are raised to it: the preconditioner stays valid.
+    """
+    levels = _levels(runs)
+    one, zero = jnp.ones_like(main), jnp.zeros_like(main)
+
+    def pivots(k, s, carry, _):
+        p, closed = carry
+        q = [_behind(x, s, f) for x, f in zip(p, (1.0, 0.0, 0.0, 1.0), strict=True)]
+        n = (
+            p[0] * q[0] + p[1] * q[2],
+            p[0] * q[1] + p[1] * q[3],
+            p[2] * q[0] + p[3] * q[2],
+            p[2] * q[1] + p[3] * q[3],
+        )
+        big = jnp.maximum(
+            jnp.maximum(jnp.abs(n[0]), jnp.abs(n[1])),
+            jnp.maximum(jnp.abs(n[2]), jnp.abs(n[3])),
+        )
+        big = jnp.where(big > 0, big, 1.0)
+        p = tuple(jnp.where(closed, x, y / big) for x, y in zip(p, n, strict=True))
+        return (p, closed | _behind(closed, s, True)), None
+
+    # [[p00, p01], [p10, p11]] per row: the product of the window's matrices.
+    start = ((main, -(lower**2), one, zero), lower == 0)
+    (p, _), _ = _doubling(levels, start, pivots)
+    d = p[0] / p[2]
+    d = jnp.where(d > floor, d, floor)  # also where d is NaN
+    c = -lower / _behind(d, 1, 1.0)  # -l_i: y_i = r_i - l_i y_(i-1)
+    u = _ahead(c, 1, 0.0)  # -l_(i+1): x_i = z_i - l_(i+1) x_(i+1)
+
+    def coefficients(k, s, carry, _):
+        c, u = carry
+        return (c * _behind(c, s, 0.0), u * _ahead(u, s, 0.0)), (c, u)
+
+    _, (forward, backward) = _doubling(levels, (c, u), coefficients)
+    return ChainFactor(d, forward, backward)
+
+
+def chain_solve(factor: ChainFactor, r: Float[Array, " m"]) -> Float[Array, " m"]:
+    """T^-1 r for the T of `factor`, shape (m,)."""
+    levels = factor.forward.shape[0]
+    forward = lambda k, s, y, c: (y + c * _behind(y, s, 0.0), None)
+    backward = lambda k, s, x, u: (x + u * _ahead(x, s, 0.0), None)
+    y, _ = _doubling(levels, r, forward, factor.forward)
+    x, _ = _doubling(levels, y / factor.d, backward, factor.backward)
+    return x

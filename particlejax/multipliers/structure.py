@@ -52,13 +52,39 @@ class Pattern(eqx.Module):
     valid: Bool[Array, "m K"]
     diagonal: Bool[Array, "m K"]
     upper: Bool[Array, "m K"]
+    # The longest chain run (rows linked by `upper`): how many doubling levels
+    # the chain preconditioner needs (`cg.chain_factor`); None: unknown (m).
+    longest_run: int | None = eqx.field(static=True, default=None)
 
     def values(self, jac: Jacobian, w) -> Float[Array, "m K"]:
         """The K entries of every row of A at this linearisation."""
+        return jnp.stack(self.columns(jac, w), axis=1)
+
+    def columns(self, jac: Jacobian, w) -> list[Float[Array, " m"]]:
+        """`values` as its K columns, each shape (m,).
+
+        Gathers of one index column at a time and per coordinate: on a CPU,
+        XLA's gathers over (m, K) index arrays fused into a reduction cost
+        several times as much as K one-dimensional gathers summed elementwise.
+        """
         d = jac.rows[0].G.shape[-1]
         G = jnp.concatenate([r.G.reshape(-1, d) for r in jac.rows])
-        products = jnp.sum(G[self.left] * G[self.right], axis=-1)
-        return jnp.where(self.valid, w[self.part] * products, 0.0)
+        coords = [G[:, c] for c in range(d)]
+        out = []
+        for k in range(self.nbr.shape[1]):
+            left, right = self.left[:, k], self.right[:, k]
+            dot = sum(g[left] * g[right] for g in coords)
+            out.append(jnp.where(self.valid[:, k], w[self.part[:, k]] * dot, 0.0))
+        return out
+
+    def product(self, columns, x: Float[Array, " m"]) -> Float[Array, " m"]:
+        """A x from A's `columns`, shape (m,)."""
+        return sum(a * x[self.nbr[:, k]] for k, a in enumerate(columns))
+
+    def pick(self, columns, mask) -> Float[Array, " m"]:
+        """Per row, the sum of the entries of `columns` where mask (m, K) holds
+        (`diagonal`: A's diagonal; `upper`: its chain superdiagonal)."""
+        return sum(jnp.where(mask[:, k], a, 0.0) for k, a in enumerate(columns))
 
 
 class Structure:
@@ -230,7 +256,16 @@ def _build_pattern(structure: Structure) -> Pattern | None:
     upper[:-1] &= _chain_runs(valid, nbr, upper)[:, None]
     upper[-1] = False
     as_jnp = lambda x: jnp.asarray(x)
-    return Pattern(*map(as_jnp, (nbr, left, right, part, valid, diagonal, upper)))
+    arrays = map(as_jnp, (nbr, left, right, part, valid, diagonal, upper))
+    return Pattern(*arrays, longest_run=_longest_run(upper.any(axis=1)[:-1]))
+
+
+def _longest_run(links) -> int:
+    """The longest run of rows joined by links (shape (m - 1,)), in rows."""
+    if links.size == 0:
+        return 1
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], links.astype(int), [0]])))
+    return int(np.max(edges[1::2] - edges[::2], initial=0)) + 1
 
 
 def _chain_runs(valid, nbr, upper) -> np.ndarray:
