@@ -104,7 +104,8 @@ class CG(MultiplierSolver):
             A = pattern.columns(jac, w)
             diag = pattern.pick(A, pattern.diagonal)
             D = jnp.where(diag > 0, diag, 1.0)
-            product = lambda x: pattern.product(A, x)
+            neighbours = pattern.neighbours()
+            product = lambda x: pattern.product(A, x, neighbours)
             # The chain runs of A (tridiagonal, positive definite) + eps D,
             # factorised once per solve (`chain_factor`).
             upper = pattern.pick(A, pattern.upper)[:-1]

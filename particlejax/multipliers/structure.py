@@ -77,9 +77,19 @@ class Pattern(eqx.Module):
             out.append(jnp.where(self.valid[:, k], w[self.part[:, k]] * dot, 0.0))
         return out
 
-    def product(self, columns, x: Float[Array, " m"]) -> Float[Array, " m"]:
-        """A x from A's `columns`, shape (m,)."""
-        return sum(a * x[self.nbr[:, k]] for k, a in enumerate(columns))
+    def neighbours(self) -> Int[Array, "K m"]:
+        """nbr transposed, shape (K, m): taken once before an iterative solve,
+        so that each product's gather lays out x[nbr] by columns."""
+        return self.nbr.T
+
+    def product(self, columns, x: Float[Array, " m"], neighbours=None):
+        """A x, shape (m,), from A's `columns` (and `neighbours()`, if taken).
+
+        One gather of x by column (not K gathers: at 100x100-cloth sizes a CPU
+        runs those several times slower) and a sum of K elementwise products
+        (not a reduction over K, several times slower at 32x32 sizes)."""
+        g = x[self.neighbours() if neighbours is None else neighbours]
+        return sum(a * g[k] for k, a in enumerate(columns))
 
     def pick(self, columns, mask) -> Float[Array, " m"]:
         """Per row, the sum of the entries of `columns` where mask (m, K) holds
