@@ -41,7 +41,7 @@ def _batch_size(states: State, values) -> int:
 
 # On a CPU a vmapped step of a small scene is a few hundred kernels, each reading
 # and writing whole (b, ...) buffers: past a few dozen members those leave the
-# caches and the step turns memory-bound (README, "Batches and devices", has the
+# caches and the step turns memory-bound (README, "Scale", has the
 # figures). So on CPU the batch runs as lax.map over groups of `ENSEMBLE_GROUP`
 # members, vmapped within a group; other back ends vmap the whole batch. None:
 # always the whole batch.

@@ -170,10 +170,9 @@ class Springs(Force):
 
     def force(self, t, q, v, mass):
         n, d = q.shape
-        # q and v gathered together: one gather per end instead of two.
-        ends = jnp.concatenate([q, v], axis=-1)
-        ends = ends[self.i] - ends[self.j]
-        l, l_dot = ends[:, :d], ends[:, d:]
+        # Gathered apart: XLA drops the gathers of a v of zeros, which
+        # SemiImplicitEuler passes (the forces of its position half).
+        l, l_dot = q[self.i] - q[self.j], v[self.i] - v[self.j]
         length = safe_norm(l)
         unit = l * (1.0 / jnp.where(length > 0, length, 1.0))[:, None]
         rate = jnp.sum(l_dot * unit, axis=-1)
