@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 import particlejax as pj
+from particlejax.multipliers import tridiagonal
 from particlejax.multipliers.dense import direct
 from particlejax.multipliers.tridiagonal import symmetric_tridiagonal_solver
 
@@ -44,7 +45,7 @@ def three_solves(diag, off, r):
 
 
 @pytest.mark.parametrize("dtype", [jnp.float64, jnp.float32])
-@pytest.mark.parametrize("m", [1, 8, 17])
+@pytest.mark.parametrize("m", [1, 8, 16, 17])
 def test_solve_equals_dense_and_lineax(m, dtype):
     (diag, off, r), M, r64 = system(m, dtype)
     ref = np.linalg.solve(M, r64)
@@ -54,6 +55,39 @@ def test_solve_equals_dense_and_lineax(m, dtype):
         assert x.dtype == dtype and x.shape == (m,)
         assert np.abs(np.asarray(x, float) - ref).max() <= 50 * EPS[dtype] * scale
         assert np.abs(np.asarray(x - old, float)).max() <= 50 * EPS[dtype] * scale
+
+
+def test_rescaled_continuants_give_the_same_factors_and_no_underflow(monkeypatch):
+    """The unrolled factorisation's power-of-two rescaling is exact (the same
+    factors bit for bit as without it, where nothing underflows), and in float32
+    it keeps the pivots of eight 2x2 blocks of condition 2e6 (pivots 1 and 1e-6
+    in turn: leading minors down to 1e-48, below float32's smallest number)
+    finite and the solve as accurate as NumPy's float32 LAPACK; without it the
+    last minors underflow and the factors are not finite."""
+
+    def factor(diag, off, rows):
+        monkeypatch.setattr(tridiagonal, "RESCALE_ROWS", rows)
+        # A new function each time: jax.jit caches traces by the function.
+        return jax.jit(lambda d, o: tridiagonal._ldl(d, o))(diag, off)
+
+    (diag, off, _), _, _ = system(16, jnp.float64, seed=4)
+    for a, b in zip(factor(diag, off, 8), factor(diag, off, 1000), strict=True):
+        np.testing.assert_array_equal(a, b)
+
+    t, m = 1e-6, 16
+    blocks = np.zeros(m - 1)
+    blocks[0::2] = np.sqrt(1 - t)
+    M = np.eye(m) + np.diag(blocks, 1) + np.diag(blocks, -1)
+    r = np.random.default_rng(5).normal(size=m)
+    ref = np.linalg.solve(M, r)
+    lapack = np.linalg.solve(M.astype(np.float32), r.astype(np.float32))
+    diag32, off32 = jnp.ones(m, jnp.float32), jnp.asarray(blocks, jnp.float32)
+    assert not np.isfinite(np.asarray(factor(diag32, off32, 1000)[0])).all()
+    inv_d, ell = factor(diag32, off32, 8)
+    assert np.isfinite(np.asarray(inv_d)).all() and np.isfinite(np.asarray(ell)).all()
+    x = np.asarray(tridiagonal._ldl_solve(inv_d, ell, jnp.asarray(r, jnp.float32)))
+    err = lambda x: np.linalg.norm(x - ref) / np.linalg.norm(ref)
+    assert err(x) <= 2 * err(lapack) + 1e-6, (err(x), err(lapack))
 
 
 def test_tridiagonal_solver_equals_the_lineax_path_on_a_chain():
@@ -112,7 +146,9 @@ def test_batched_solve_has_no_loop_and_equals_each_solve():
     x = jax.jit(jax.vmap(batched))(diags, rs)
     one = jax.jit(batched)
     for k in range(5):
-        np.testing.assert_array_equal(x[k], one(diags[k], rs[k]))
+        # vmap turns the unrolled scalar recurrences into vector ones, which the
+        # compiler may contract into fused multiply-adds differently.
+        np.testing.assert_allclose(x[k], one(diags[k], rs[k]), rtol=1e-14, atol=0)
 
 
 def test_reverse_pass_through_a_chain_has_no_error_callbacks():

@@ -21,23 +21,41 @@ import jax.numpy as jnp
 from .base import MultiplierSolver
 from .dense import direct
 
+# `_ldl` rescales its continuants by a power of two every this many rows: the
+# pivots of M (unit diagonal plus eps) lie in [eps, 1 + eps], so in float32 a
+# product of 8 of them stays above 1e-28, far from underflow.
+RESCALE_ROWS = 8
+
 
 def _ldl(diag, off):
     """M = L D L^T of the symmetric tridiagonal M (diagonal `diag`, shape (m,),
-    off-diagonal `off`, shape (m - 1,)): (D's diagonal, shape (m,), L's
-    subdiagonal, shape (m - 1,)). No pivoting: M is positive definite."""
+    off-diagonal `off`, shape (m - 1,)): (the reciprocals of D's diagonal, shape
+    (m,), L's subdiagonal, shape (m - 1,)). No pivoting: M is positive definite.
 
-    def eliminate(d, row):
-        a, o = row
-        ell = o / d
-        d = a - ell * o
-        return d, (d, ell)
+    The pivots are ratios of continuants (the leading minors), d_k = theta_k /
+    theta_(k-1) with theta_k = a_k theta_(k-1) - o_(k-1)^2 theta_(k-2): in exact
+    arithmetic the elimination's d_k = a_k - o_(k-1)^2 / d_(k-1), with the same
+    cancellation, but its serial chain holds only products and sums, which XLA
+    fuses into one kernel (a chain of divides it keeps one kernel per row). The
+    pair (theta_k, theta_(k-1)) is scaled by an exact power of two every
+    RESCALE_ROWS rows; the ratio does not change.
+    """
+    m = diag.shape[0]
+    one = jnp.ones_like(diag[0])
+    prev, cur = one, diag[0]
+    nums, dens = [cur], [one]
+    for k in range(1, m):
+        if k % RESCALE_ROWS == 0:
+            cur, e = jnp.frexp(cur)
+            prev = jnp.ldexp(prev, -e)
+        prev, cur = cur, diag[k] * cur - off[k - 1] ** 2 * prev
+        nums.append(cur)
+        dens.append(prev)
+    inv_d = jnp.stack(dens) / jnp.stack(nums)
+    return inv_d, off * inv_d[:-1]
 
-    _, (d, ell) = jax.lax.scan(eliminate, diag[0], (diag[1:], off), unroll=True)
-    return jnp.concatenate([diag[:1], d]), ell
 
-
-def _ldl_solve(d, ell, r):
+def _ldl_solve(inv_d, ell, r):
     """x = M^-1 r, shape (m,), from `_ldl`'s factors."""
 
     def forward(z, row):
@@ -46,7 +64,7 @@ def _ldl_solve(d, ell, r):
         return z, z
 
     _, z = jax.lax.scan(forward, r[0], (r[1:], ell), unroll=True)
-    y = jnp.concatenate([r[:1], z]) / d
+    y = jnp.concatenate([r[:1], z]) * inv_d
 
     def backward(x, row):
         yi, li = row
