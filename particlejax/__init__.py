@@ -45,6 +45,7 @@ _EXPORTS = {
     "solve_info": "dynamics",
     "vector_field": "dynamics",
     "ensemble": "ensemble",
+    "ensemble_to_file": "ensemble",
     "fit": "fit",
     "Drag": "forces",
     "Floor": "forces",
@@ -141,7 +142,7 @@ if TYPE_CHECKING:  # the same names, for type checkers and editors
         solve_info,
         vector_field,
     )
-    from .ensemble import ensemble
+    from .ensemble import ensemble, ensemble_to_file
     from .fit import fit
     from .forces import (
         Drag,

@@ -138,6 +138,9 @@ def local_members(tree) -> tuple[np.ndarray, object]:
 
 ENSEMBLE = "ensemble.json"
 ENSEMBLE_FORMAT = "particlejax.ensemble"
+# pj.ensemble_to_file's record of the chunks written so far (removed when complete).
+PROGRESS = "ensemble-progress.json"
+PROGRESS_FORMAT = "particlejax.ensemble-progress"
 
 
 def _member_name(k: int) -> str:
@@ -168,6 +171,33 @@ def _barrier(name: str) -> None:
         multihost_utils.sync_global_devices(name)
 
 
+def write_members(directory, trajectory, scene=None, offset: int = 0, count=None):
+    """Write the members of `trajectory` (t (b, T), q and v (b, T, n, d)) this
+    process holds, among its first `count` (default all b), member k to the file
+    of member offset + k (one atomic `pj.save` each; a member held by several
+    processes is written by the lowest). `scene` goes with member 0 of the
+    batch. No manifest, no barrier: `save_members` and `pj.ensemble_to_file`
+    build on it."""
+    import jax
+
+    from . import io
+
+    directory = Path(directory)
+    writer = _writers(trajectory.q)
+    count = len(writer) if count is None else count
+    indices, mine = local_members(trajectory)
+    s, lams = mine.status, mine.multipliers
+    for row, k in enumerate(indices):
+        if k >= count or writer[k] != jax.process_index():
+            continue
+        status = None if s is None else type(s)(s.code[row], s.t[row], s.steps[row])
+        multipliers = None if lams is None else tuple(lam[row] for lam in lams)
+        one = type(mine)(
+            mine.t[row], mine.q[row], mine.v[row], status, multipliers=multipliers
+        )
+        io.save(directory / _member_name(offset + k), one, scene if k == 0 else None)
+
+
 def save_members(directory, trajectory, scene=None) -> None:
     """Write a batch of rollouts (a `pj.ensemble` result, t (b, T), q and v
     (b, T, n, d)) to `directory`, each process writing the members it holds,
@@ -177,7 +207,7 @@ def save_members(directory, trajectory, scene=None) -> None:
     "version", "members": b}) once every process has written its files, and
     removes an earlier one before any is written, so a directory with a manifest
     is complete. `scene` is stored with member 0. `pj.load(directory)` reads the
-    batch back."""
+    batch back. Several hosts need a file system they share."""
     import jax
 
     from . import io
@@ -188,18 +218,14 @@ def save_members(directory, trajectory, scene=None) -> None:
         directory.mkdir(parents=True, exist_ok=True)
         (directory / ENSEMBLE).unlink(missing_ok=True)
     _barrier("particlejax.save_members: start")
-    writer = _writers(trajectory.q)
-    indices, mine = local_members(trajectory)
-    s = mine.status
-    for row, k in enumerate(indices):
-        if writer[k] != jax.process_index():
-            continue
-        status = None if s is None else type(s)(s.code[row], s.t[row], s.steps[row])
-        one = type(mine)(mine.t[row], mine.q[row], mine.v[row], status=status)
-        io.save(directory / _member_name(k), one, scene if k == 0 else None)
+    write_members(directory, trajectory, scene)
     _barrier("particlejax.save_members: written")
     if lead:
-        meta = {"format": ENSEMBLE_FORMAT, "version": 1, "members": len(writer)}
+        meta = {
+            "format": ENSEMBLE_FORMAT,
+            "version": 1,
+            "members": int(trajectory.q.shape[0]),
+        }
         io._write_json(directory / ENSEMBLE, meta)
     _barrier("particlejax.save_members: done")
 
@@ -231,11 +257,13 @@ def load_members(directory):
         members.append(io.load(file))
     io._expect(directory, bool(members), "an ensemble of no members")
     like = members[0]
+    lams = lambda m: None if m.multipliers is None else [x.shape for x in m.multipliers]
     for k, m in enumerate(members):
-        same = (m.q.shape, m.q.dtype, m.status is None) == (
+        same = (m.q.shape, m.q.dtype, m.status is None, lams(m)) == (
             like.q.shape,
             like.q.dtype,
             like.status is None,
+            lams(like),
         )
         io._expect(directory / _member_name(k), same, "not shaped as member 0")
     return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *members)

@@ -10,7 +10,11 @@ global array that `pj.distributed.gather` fetches whole.
 
 from __future__ import annotations
 
+import contextlib
+import os
+import re
 from collections.abc import Callable
+from pathlib import Path
 
 import equinox as eqx
 import jax
@@ -21,7 +25,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from .distributed import gather
 from .integrate import SimulationError, simulate
 from .scene import Scene
-from .state import OK, REASONS, State, Trajectory
+from .state import OK, REASONS, State, Status, Trajectory
 
 
 def _batch_size(states: State, values) -> int:
@@ -180,3 +184,194 @@ def ensemble(
                 "trajectory with its status."
             )
     return traj
+
+
+def _member_files(directory: Path):
+    return [
+        e.path
+        for e in os.scandir(directory)
+        if re.fullmatch(r"\.?member-\d{6,}\.npz(\.[0-9a-f]+\.tmp)?", e.name)
+    ]
+
+
+def _broadcast(x: np.ndarray) -> np.ndarray:
+    """Process 0's `x` on every process (a collective when there are several)."""
+    if jax.process_count() == 1:
+        return x
+    from jax.experimental import multihost_utils
+
+    return np.asarray(multihost_utils.broadcast_one_to_all(x))
+
+
+def ensemble_to_file(
+    scene: Scene,
+    states: State,
+    t1: float,
+    dt: float,
+    path,
+    *,
+    chunk_members: int,
+    vary: Callable[[Scene], object] | None = None,
+    values=None,
+    devices=None,
+    resume: bool = True,
+    throw: bool = True,
+    **simulate_options,
+) -> Status:
+    """`pj.ensemble` written to the directory `path` `chunk_members` members at a
+    time, so a batch larger than memory streams through: each chunk is one
+    `pj.ensemble` call (sharded over `devices`; across processes after
+    `pj.distributed.initialize()`, every process making the same call), each
+    process writes the members of it that it holds, one atomic `pj.save` file per
+    member, and memory holds one chunk's rows at a time. The last chunk is padded
+    to the chunk's size (one compiled program for all chunks). `pj.load(path)`
+    reads the batch back, t (b, T), q and v (b, T, n, d), member for member equal
+    to `pj.ensemble` of the same call; `ensemble.json` is written last, so a
+    directory with it is complete. Several hosts need a file system they share.
+
+    states, vary, values, devices, simulate_options: as for `pj.ensemble`.
+    chunk_members: members per chunk, an int >= 1.
+    resume: continue a directory holding part of the same run (same scene,
+    states, values, vary, t1, dt, chunk_members, solver and options) after its
+    last complete chunk; a directory holding another run is refused with a
+    ValueError. resume=False starts afresh (removing the member files there).
+    throw: raise `SimulationError` naming the first failed member once every
+    member is on disk; with throw=False the returned status tells.
+
+    Returns the batch's `pj.Status`: code, t and steps, each of shape (b,).
+    """
+    from . import io
+    from .distributed import (
+        ENSEMBLE,
+        ENSEMBLE_FORMAT,
+        PROGRESS,
+        PROGRESS_FORMAT,
+        _barrier,
+        write_members,
+    )
+    from .integrate import RK4
+
+    if not isinstance(scene, Scene):
+        raise TypeError(f"scene: expected a pj.Scene, got {type(scene).__name__}")
+    if not isinstance(states, State):
+        raise TypeError(f"states: expected a pj.State, got {type(states).__name__}")
+    if not isinstance(chunk_members, (int, np.integer)) or isinstance(
+        chunk_members, bool
+    ):
+        raise TypeError(f"chunk_members: expected an int, got {chunk_members!r}")
+    if chunk_members < 1:
+        raise ValueError(f"chunk_members: must be >= 1, got {chunk_members}")
+    if (vary is None) != (values is None):
+        raise ValueError("vary and values: give both (a parameter sweep) or neither")
+    b = _batch_size(states, values)
+    k = min(int(chunk_members), b)
+    batched_states = states.q.ndim == 3
+    host = lambda tree: jax.tree_util.tree_map(np.asarray, tree)
+    states = host(states)
+    values = None if values is None else host(values)
+
+    options = dict(simulate_options)
+    solver = options.pop("solver", None)
+    run = io._digest(
+        {
+            "format": PROGRESS_FORMAT,
+            "scene": scene,
+            "states": (states.q, states.v),
+            "values": values,
+            "vary": vary,
+            "t1": float(t1),
+            "dt": float(dt),
+            "chunk_members": k,
+            "solver": RK4() if solver is None else solver,
+            "options": {
+                key: value
+                for key, value in sorted(options.items())
+                if key not in io._NOT_ROLLOUT
+            },
+        }
+    )
+
+    directory = Path(path)
+    lead = jax.process_index() == 0
+    if lead:
+        directory.mkdir(parents=True, exist_ok=True)
+    _barrier("particlejax.ensemble_to_file: start")
+    code = np.zeros(b, np.int64)
+    t_end = np.zeros(b, np.float64)
+    steps = np.zeros(b, np.int64)
+    with io._Lock(directory) if lead else contextlib.nullcontext():
+        done, other = 0, 0
+        if lead:
+            found = None
+            for name in (ENSEMBLE, PROGRESS):
+                if (directory / name).exists():
+                    found = io._read_json(directory / name)
+                    break
+            if resume and isinstance(found, dict) and found.get("run") == run:
+                done = int(found.get("done", b))
+                s = found["status"]
+                code[:done], t_end[:done], steps[:done] = s["code"], s["t"], s["steps"]
+            elif resume and found is not None:
+                other = 1
+            else:
+                (directory / ENSEMBLE).unlink(missing_ok=True)
+                (directory / PROGRESS).unlink(missing_ok=True)
+                for file in _member_files(directory):
+                    os.unlink(file)
+        flags = _broadcast(np.array([done, other], np.int64))
+        if flags[1]:
+            raise ValueError(
+                f"path: {directory} holds another ensemble (or one `save_members` "
+                "wrote); pass resume=False to overwrite it or choose another path"
+            )
+        done = int(flags[0])
+        if done:
+            code, t_end, steps = (
+                _broadcast(x).astype(x.dtype) for x in (code, t_end, steps)
+            )
+
+        def record(file, name, n, **extra):
+            status = {"code": code[:n].tolist(), "t": t_end[:n].tolist()}
+            status["steps"] = steps[:n].tolist()
+            meta = {"format": name, "version": 1, "members": b, "run": run, **extra}
+            io._write_json(directory / file, {**meta, "status": status})
+
+        for lo in range(done, b, k):
+            hi = min(b, lo + k)
+            idx = np.minimum(np.arange(lo, lo + k), b - 1)  # padded: one program
+            cut = lambda tree, idx=idx: jax.tree_util.tree_map(lambda x: x[idx], tree)
+            traj = ensemble(
+                scene,
+                cut(states) if batched_states else states,
+                t1,
+                dt,
+                vary=vary,
+                values=None if values is None else cut(values),
+                devices=devices,
+                throw=False,
+                **simulate_options,
+            )
+            s = gather(traj.status)
+            code[lo:hi] = s.code[: hi - lo]
+            t_end[lo:hi] = s.t[: hi - lo]
+            steps[lo:hi] = s.steps[: hi - lo]
+            write_members(directory, traj, scene, offset=lo, count=hi - lo)
+            del traj
+            _barrier(f"particlejax.ensemble_to_file: chunk at {lo}")
+            if lead:
+                record(PROGRESS, PROGRESS_FORMAT, hi, done=hi)
+        if lead and not (directory / ENSEMBLE).exists():
+            record(ENSEMBLE, ENSEMBLE_FORMAT, b)
+            (directory / PROGRESS).unlink(missing_ok=True)
+        _barrier("particlejax.ensemble_to_file: done")
+    status = Status(jnp.asarray(code), jnp.asarray(t_end), jnp.asarray(steps))
+    failed = np.flatnonzero(code != OK)
+    if throw and failed.size:
+        first = int(failed[0])
+        raise SimulationError(
+            f"particlejax.ensemble_to_file: {failed.size} of {b} rollouts failed; "
+            f"the first, member {first}, at t = {t_end[first]:.6g}: "
+            f"{REASONS[int(code[first])]}. Every member's rows are in {directory} "
+            "(pj.load)."
+        )
+    return status

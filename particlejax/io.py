@@ -604,8 +604,8 @@ def _trajectory(arrays) -> Trajectory:
 def load(path: PathLike) -> Trajectory:
     """Read a trajectory file written by `save`, a directory written by
     `simulate_to_file` (its complete chunks joined into one trajectory), or one
-    written by `pj.distributed.save_members` (its members stacked: a batch, every
-    field with a leading axis b).
+    written by `pj.distributed.save_members` or `pj.ensemble_to_file` (its members
+    stacked: a batch, every field with a leading axis b).
 
     Returns a `pj.Trajectory`: t (T,), q and v (T, n, d), and the status if one was
     saved. Raises `pj.FileError` (a ValueError) naming the file and the defect for
@@ -615,11 +615,19 @@ def load(path: PathLike) -> Trajectory:
     manifest's (another rollout, out of order, missing), a path outside the
     directory, or anything but a regular file.
     """
-    from .distributed import ENSEMBLE, load_members  # save_members' directories
+    from .distributed import ENSEMBLE, PROGRESS, load_members  # ensembles
 
     path = Path(path)
     if path.is_dir() and (path / ENSEMBLE).exists():
         return load_members(path)
+    if path.is_dir() and (path / PROGRESS).exists():
+        progress = _read_json(path / PROGRESS)
+        done = progress.get("done") if isinstance(progress, dict) else None
+        members = progress.get("members") if isinstance(progress, dict) else None
+        raise FileError(
+            f"{path}: an incomplete ensemble: {done} of {members} members written "
+            "(pj.ensemble_to_file with the same arguments resumes it)"
+        )
     if path.is_dir():
         return _load_rollout(path)
     _, arrays = _read_npz(path)

@@ -2,7 +2,8 @@
 (coordinator on 127.0.0.1, gloo CPU collectives), two forced host devices each,
 one batch sharded over all four devices. The README's recipe runs as written and
 its gathered result equals this process's one-device run bit for bit (float64);
-a member that blows up makes both processes raise the same error (float32). The
+a member that blows up makes both processes raise the same error (float32), and
+each writes its own members (`save_members`, `pj.ensemble_to_file`). The
 launcher's own behaviour (loopback environment, a failure ends the others) is
 tested without JAX."""
 
@@ -119,6 +120,17 @@ BLOWUP = textwrap.dedent(
         scene, state0, 1.0, 1e-2, throw=False, devices=jax.local_devices()[:1], **six
     )
     q6 = pj.distributed.gather(padded).q
+    stream = lambda **kw: pj.ensemble_to_file(
+        scene, state0, 1.0, 1e-2, "streamed", chunk_members=4, **six, **kw
+    )  # two chunks over the four devices, the second padded
+    streamed_codes = stream(throw=False).code.tolist()
+    try:
+        stream()  # complete: read back, and raised the same in every process
+        streamed_error = None
+    except pj.SimulationError as e:
+        streamed_error = str(e)
+    if k == 0:
+        np.save("here6.npy", here6.q)
     try:
         pj.ensemble(scene, state0, 1.0, 1e-2, **six)
         padded_error = None
@@ -136,6 +148,7 @@ BLOWUP = textwrap.dedent(
         "indices": idx.tolist(),
         "mine": bool(np.array_equal(mine.q, whole.q[idx], equal_nan=True)),
         "error": error,
+        "streamed": [streamed_codes, streamed_error],
     }, open(f"out-{k}.json", "w"))
     """
 )
@@ -172,6 +185,15 @@ def test_a_blow_up_raises_the_same_error_in_every_process(tmp_path):
     np.testing.assert_array_equal(loaded.q, whole["q"])
     np.testing.assert_array_equal(loaded.status.code, whole["code"])
     assert loaded.q.shape[0] == 4 and loaded.q.dtype == np.float32
+
+    # pj.ensemble_to_file across the processes: each chunk's members written by
+    # the processes holding them; equal to one device's run, the same error in both.
+    streamed = pj.load(tmp_path / "streamed")
+    np.testing.assert_array_equal(streamed.q, np.load(tmp_path / "here6.npy"))
+    codes, error = results[0]["streamed"]
+    assert results[1]["streamed"] == [codes, error]
+    assert codes[3] != 0 and codes[:3] + codes[4:] == [0, 0, 0, 0, 0]
+    assert "1 of 6 rollouts failed; the first, member 3" in error
 
 
 def test_saved_members_load_as_the_batch_and_a_missing_one_is_refused(tmp_path):
