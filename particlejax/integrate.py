@@ -491,7 +491,11 @@ def _fixed_steps(terms, solver, y0, ts, save_every, n_save, n_steps):
         y_in, state_in = select(alive, (y, state), (y0, state0))
         if isolated:
             keep = lambda y, state, t0, t1: (y, state)
-            y1, state1 = jax.lax.cond(alive, advance, keep, y_in, state_in, t0, t1)
+            # The branch is checkpointed too, so in reverse mode the step is
+            # recomputed inside the cond's transpose, one computation with it:
+            # no residuals pass between a forward cond and a transposed one.
+            go = jax.checkpoint(advance)
+            y1, state1 = jax.lax.cond(alive, go, keep, y_in, state_in, t0, t1)
         else:
             y1, state1 = advance(y_in, state_in, t0, t1)
         y1, state1 = select(alive, (y1, state1), (y, state))

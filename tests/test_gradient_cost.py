@@ -2,7 +2,8 @@
 proxies (the jaxpr of value-and-grad), not by timings (those are
 particlejax.bench.gradients'): a small scene's reverse pass stacks one state per
 step, not the step's intermediates, and runs each step as its own computation (a
-cond); a large one keeps the plain loop; the two give the same gradient.
+cond), recomputed inside its transpose; a large one keeps the plain loop; the two
+give the same gradient.
 """
 
 import equinox as eqx
@@ -80,6 +81,18 @@ def test_small_scene_reverse_pass_stacks_states_not_intermediates(chain):
     _, _, jaxpr = chain
     assert jax.default_backend() != "cpu" or _stacked_per_step(jaxpr) <= 8
     assert jax.default_backend() != "cpu" or _conds(jaxpr) >= 1
+
+
+def test_a_step_is_recomputed_inside_its_transpose(chain):
+    """The isolated step's branch is checkpointed too, so reverse mode runs one
+    cond per step, the step's recomputation and its transpose together, and no
+    cond hands the step's residuals to another (without it: a forward cond of
+    319 outputs and a transposed one of 322 inputs for this chain)."""
+    _, _, jaxpr = chain
+    conds = [e for e in _eqns(jaxpr) if e.primitive.name == "cond"]
+    assert jax.default_backend() != "cpu" or conds
+    widest = max((max(len(e.invars), len(e.outvars)) for e in conds), default=0)
+    assert widest <= 32, widest
 
 
 def test_isolated_steps_give_the_plain_loops_gradient(chain, monkeypatch):
