@@ -411,7 +411,8 @@ def _lean_solvers():
 # Reverse mode recomputes each saved segment once (jax.checkpoint over it) and, in
 # segments longer than this many steps, blocks of about its square root once more,
 # so the memory of a gradient grows with the saved rows and sqrt(save_every), not
-# with the number of steps.
+# with the number of steps (a small scene's isolated steps: up to
+# ISOLATED_SEGMENT_NUMBERS numbers of states a segment, then in blocks as well).
 SEGMENT_STEPS = 16
 
 # A small scene's step is a hundred-odd kernels of a few numbers each, and what it
@@ -426,6 +427,7 @@ SEGMENT_STEPS = 16
 # recomputes each step just before its transpose. Larger states (a 10x10 cloth)
 # are limited by arithmetic, which the recomputation would only add to.
 ISOLATED_MAX_SIZE = 256
+ISOLATED_SEGMENT_NUMBERS = 2**16
 
 
 def _isolated(y0) -> bool:
@@ -436,12 +438,12 @@ def _isolated(y0) -> bool:
     return jax.default_backend() == "cpu" and size <= ISOLATED_MAX_SIZE
 
 
-def _scan_steps(step, carry, t0s, t1s):
+def _scan_steps(step, carry, t0s, t1s, most=SEGMENT_STEPS):
     """`step` over the steps t0s[k] -> t1s[k], shape (K,), as one lax.scan; for K >
-    SEGMENT_STEPS, as blocks of ~sqrt(K) steps, each recomputed in reverse mode."""
+    `most`, as blocks of ~sqrt(K) steps, each recomputed in reverse mode."""
     k = t0s.shape[0]
     body = lambda c, tt: (step(c, *tt), None)
-    if k <= SEGMENT_STEPS:
+    if k <= most:
         return jax.lax.scan(body, carry, (t0s, t1s))[0]
     size = math.isqrt(k)
     blocks, rest = divmod(k, size)
@@ -505,11 +507,20 @@ def _fixed_steps(terms, solver, y0, ts, save_every, n_save, n_steps):
 
     if isolated:
         step = jax.checkpoint(step)
+    # Isolated, reverse mode stacks one state per step: a segment of up to
+    # ISOLATED_SEGMENT_NUMBERS numbers of states needs no blocks (and no third
+    # forward computation of its steps).
+    size = sum(x.size for x in jax.tree.leaves((y0, state0)))
+    most = (
+        max(SEGMENT_STEPS, ISOLATED_SEGMENT_NUMBERS // size)
+        if isolated
+        else SEGMENT_STEPS
+    )
 
     @jax.checkpoint
     def segment(carry, tt):
         alive_before = carry[2]
-        carry = _scan_steps(step, carry, *tt)
+        carry = _scan_steps(step, carry, *tt, most)
         y, _, alive, t_stop, _ = carry
         inf = jax.tree.map(lambda x: jnp.full_like(x, jnp.inf), y)
         row_y = select(alive_before, y, inf)

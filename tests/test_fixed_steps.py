@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 import particlejax as pj
+from particlejax import integrate
 
 DIFFRAX = diffrax.RecursiveCheckpointAdjoint()
 
@@ -120,9 +121,12 @@ def test_gradient_through_blocks_matches_central_differences(solver):
     np.testing.assert_allclose(grad[0], ref[0], rtol=1e-10, atol=1e-14)
 
 
-def test_reverse_memory_grows_slower_than_the_steps():
-    """XLA's temporary buffers of value-and-grad: 16x the steps (same saved rows)
-    cost less than 5x the memory (sqrt: 4x), where storing every step is 16x."""
+def test_reverse_memory_grows_slower_than_the_steps(monkeypatch):
+    """XLA's temporary buffers of value-and-grad: with segments in blocks, 16x the
+    steps (same saved rows) cost less than 5x the memory (sqrt: 4x), where storing
+    every step is 16x. A small scene's segment of up to ISOLATED_SEGMENT_NUMBERS
+    numbers of states is not blocked: at most that many float64s more, at any
+    number of steps."""
     scene, state0 = pj.scenes.chain(2)
 
     def temp(steps):
@@ -135,5 +139,15 @@ def test_reverse_memory_grows_slower_than_the_steps():
         compiled = jax.jit(jax.value_and_grad(loss)).lower(state0.v).compile()
         return compiled.memory_analysis().temp_size_in_bytes
 
-    small, large = temp(400), temp(6400)
-    assert large < 5 * small, (small, large)
+    steps = (400, 6400, 102400)
+    stored = [temp(k) for k in steps]
+    cap = 8 * integrate.ISOLATED_SEGMENT_NUMBERS  # bytes of float64
+    monkeypatch.setattr(integrate, "ISOLATED_SEGMENT_NUMBERS", 0)
+    jax.clear_caches()
+    blocked = [temp(k) for k in steps]
+    assert blocked[1] < 5 * blocked[0], blocked
+    assert all(s <= b + cap for s, b in zip(stored, blocked, strict=True)), (
+        stored,
+        blocked,
+    )
+    assert stored[1] > 2 * blocked[1]  # 1,600-step segments stored, not blocked
