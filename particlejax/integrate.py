@@ -512,7 +512,7 @@ def _fixed_steps(terms, solver, y0, ts, save_every, n_save, n_steps):
     # forward computation of its steps).
     size = sum(x.size for x in jax.tree.leaves((y0, state0)))
     most = (
-        max(SEGMENT_STEPS, ISOLATED_SEGMENT_NUMBERS // size)
+        max(SEGMENT_STEPS, ISOLATED_SEGMENT_NUMBERS // max(size, 1))
         if isolated
         else SEGMENT_STEPS
     )
