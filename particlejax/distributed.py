@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -145,6 +146,13 @@ PROGRESS_FORMAT = "particlejax.ensemble-progress"
 
 def _member_name(k: int) -> str:
     return f"member-{k:06d}.npz"
+
+
+def member_files(directory) -> list[str]:
+    """The paths of the member files in `directory` and of their temporary files
+    (a writer killed mid-file leaves one: `.member-000000.npz.<hex>.tmp`)."""
+    name = re.compile(r"\.?member-\d{6,}\.npz(\.[0-9a-f]+\.tmp)?")
+    return [e.path for e in os.scandir(directory) if name.fullmatch(e.name)]
 
 
 def _writers(x) -> np.ndarray:

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import contextlib
 import os
-import re
 from collections.abc import Callable
 from pathlib import Path
 
@@ -186,14 +185,6 @@ def ensemble(
     return traj
 
 
-def _member_files(directory: Path):
-    return [
-        e.path
-        for e in os.scandir(directory)
-        if re.fullmatch(r"\.?member-\d{6,}\.npz(\.[0-9a-f]+\.tmp)?", e.name)
-    ]
-
-
 def _broadcast(x: np.ndarray) -> np.ndarray:
     """Process 0's `x` on every process (a collective when there are several)."""
     if jax.process_count() == 1:
@@ -247,6 +238,7 @@ def ensemble_to_file(
         PROGRESS,
         PROGRESS_FORMAT,
         _barrier,
+        member_files,
         write_members,
     )
     from .integrate import RK4
@@ -316,7 +308,7 @@ def ensemble_to_file(
             else:
                 (directory / ENSEMBLE).unlink(missing_ok=True)
                 (directory / PROGRESS).unlink(missing_ok=True)
-                for file in _member_files(directory):
+                for file in member_files(directory):
                     os.unlink(file)
         flags = _broadcast(np.array([done, other], np.int64))
         if flags[1]:

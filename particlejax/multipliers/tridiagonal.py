@@ -38,7 +38,8 @@ def _ldl(diag, off):
     cancellation, but its serial chain holds only products and sums, which XLA
     fuses into one kernel (a chain of divides it keeps one kernel per row). The
     pair (theta_k, theta_(k-1)) is scaled by an exact power of two every
-    RESCALE_ROWS rows; the ratio does not change.
+    RESCALE_ROWS rows; the ratio does not change. The loop over rows is written
+    out: only for m <= Tridiagonal.UNROLLED_MAX_ROWS (larger systems go to gtsv).
     """
     m = diag.shape[0]
     one = jnp.ones_like(diag[0])
