@@ -7,11 +7,33 @@ from collections.abc import Callable
 
 import equinox as eqx
 import jax.numpy as jnp
+import numpy as np
+
+# Axes of at most this many entries are summed elementwise (`small_sum`).
+UNROLLED_SUM = 16
+
+
+def small_sum(x, axes=(-1,)):
+    """The sum of x over `axes`: entry by entry when they hold at most
+    UNROLLED_SUM entries together (a vector's few coordinates, a constraint row's
+    k x d Jacobian entries), else by a reduction.
+
+    Why: vmapped over many rods or springs, XLA's CPU reduction over a size-3 axis
+    (an (m, 3) array summed over its last axis) costs several times the sum of its
+    three columns, and such sums sit in every step of a cloth."""
+    axes = sorted(a % x.ndim for a in axes)
+    if int(np.prod([x.shape[a] for a in axes])) > UNROLLED_SUM:
+        return jnp.sum(x, axis=tuple(axes))
+    for a in reversed(axes):
+        x = sum(jnp.take(x, c, axis=a) for c in range(x.shape[a]))
+    return x
 
 
 def safe_norm(x, axis=-1, keepdims=False):
     """|x| along `axis`, with a zero (not NaN) derivative where x = 0."""
-    sq = jnp.sum(x * x, axis=axis, keepdims=keepdims)
+    sq = small_sum(x * x, (axis,))
+    if keepdims:
+        sq = jnp.expand_dims(sq, axis)
     nonzero = sq > 0
     # The double where keeps the backward pass of sqrt away from 0.
     return jnp.where(nonzero, jnp.sqrt(jnp.where(nonzero, sq, 1.0)), 0.0)

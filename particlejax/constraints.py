@@ -27,7 +27,7 @@ import numpy as np
 from jaxtyping import Array, Float, Int
 
 from . import _checks
-from ._util import as_callable, takes_time
+from ._util import as_callable, small_sum, takes_time
 
 
 class Rows(eqx.Module):
@@ -254,7 +254,9 @@ def _check_points(name: str, points) -> None:
 def _squared_residual(offset, length):
     # (|x|^2 - L^2) / (2 L): equal to |x| - L to first order, so |C| reads as a length,
     # yet smooth everywhere (no sqrt, hence no NaN where |x| = 0).
-    return (jnp.sum(offset * offset) - length**2) / (2 * length)
+    # Coordinate by coordinate (`small_sum`): vmapped over a cloth's rods, a
+    # reduction over the size-d axis costs several times as much.
+    return (small_sum(offset * offset) - length**2) / (2 * length)
 
 
 def _schedule_shape(name, f):

@@ -19,7 +19,7 @@ import numpy as np
 from jaxtyping import Array, Float, Int
 
 from . import _checks
-from ._util import as_callable, finite_mass, safe_norm, takes_time
+from ._util import as_callable, finite_mass, safe_norm, small_sum, takes_time
 
 
 class Force(eqx.Module):
@@ -175,7 +175,7 @@ class Springs(Force):
         l, l_dot = q[self.i] - q[self.j], v[self.i] - v[self.j]
         length = safe_norm(l)
         unit = l * (1.0 / jnp.where(length > 0, length, 1.0))[:, None]
-        rate = jnp.sum(l_dot * unit, axis=-1)
+        rate = small_sum(l_dot * unit)
         f = -(self.ks * (length - self.rest) + self.kd * rate)[:, None] * unit
         if self.incidence is None:
             return jnp.zeros_like(q).at[self.i].add(f).at[self.j].add(-f)

@@ -86,3 +86,62 @@ def test_size_counts_rows():
     assert BLOCKS_2D["pin"].size(5, 2) == 4
     assert BLOCKS_2D["rod"].size(5, 2) == 3
     assert BLOCKS_2D["implicit"].size(5, 2) == 2
+
+
+def _small_reductions(fn, *args):
+    """The reduce_sum equations of fn's jaxpr (sub-jaxprs included) that sum
+    over axes of at most 16 entries together."""
+    found = []
+
+    def walk(jaxpr):
+        for eqn in jaxpr.eqns:
+            if eqn.primitive.name == "reduce_sum":
+                shape = eqn.invars[0].aval.shape
+                size = int(np.prod([shape[a] for a in eqn.params["axes"]]))
+                if size <= 16:
+                    found.append((shape, eqn.params["axes"]))
+            for p in eqn.params.values():
+                for sub in p if isinstance(p, (list, tuple)) else (p,):
+                    inner = getattr(sub, "jaxpr", None)
+                    if inner is not None:
+                        walk(getattr(inner, "jaxpr", inner))
+
+    walk(jax.make_jaxpr(fn)(*args).jaxpr)
+    return found
+
+
+def test_cloth_rows_and_forces_sum_coordinates_without_reductions():
+    """A cloth's rods and springs sum their few coordinates entry by entry: on a
+    CPU a reduction over a size-3 axis, vmapped over thousands of rods, costs
+    several times as much (README, "Large steps"). Fails on a jnp.sum over d."""
+    jax.config.update("jax_enable_x64", True)
+    scene, s0 = pj.scenes.cloth(4, 4)
+    rows = lambda q, v: linearize(scene.constraints, q, v)
+    assert _small_reductions(rows, s0.q, s0.v) == []
+    residual = lambda q: jnp.concatenate([c.residual(q) for c in scene.constraints])
+    assert _small_reductions(residual, s0.q) == []
+    jac = linearize(scene.constraints, s0.q, s0.v)
+    assert _small_reductions(jac.mv, s0.q) == []
+    springs, s1 = pj.scenes.cloth(4, 4, links="springs")
+    force = lambda q, v: springs.forces[1].force(0.0, q, v, springs.mass)
+    assert _small_reductions(force, s1.q, s1.v + 0.1) == []
+
+
+@pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
+@pytest.mark.parametrize(
+    "shape,axes",
+    [((7, 3), (-1,)), ((5, 2, 3), (1, 2)), ((4, 20), (-1,)), ((3, 5, 4), (1, 2))],
+)
+def test_small_sum_equals_jnp_sum(dtype, shape, axes):
+    from particlejax._util import small_sum
+
+    jax.config.update("jax_enable_x64", True)
+    x = jnp.asarray(rng.normal(size=shape), dtype)
+    got = small_sum(x, axes)
+    want = np.sum(np.asarray(x, np.float64), axis=axes)
+    assert got.dtype == dtype and got.shape == want.shape
+    tol = 1e-6 if dtype == jnp.float32 else 1e-14
+    np.testing.assert_allclose(np.asarray(got), want, rtol=tol, atol=tol)
+    cot = jnp.ones(want.shape, dtype)
+    (grad,) = jax.vjp(lambda x: small_sum(x, axes), x)[1](cot)
+    np.testing.assert_array_equal(np.asarray(grad), np.ones(shape))

@@ -11,6 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
+from .._util import small_sum
 from ..constraints import Rows
 
 
@@ -53,9 +54,7 @@ class Jacobian(eqx.Module):
 
     def mv(self, u: Float[Array, "n d"]) -> Float[Array, " m"]:
         """J u for u of shape (n, d)."""
-        return jnp.concatenate(
-            [jnp.sum(r.G * u[r.index], axis=(1, 2)) for r in self.rows]
-        )
+        return jnp.concatenate([small_sum(r.G * u[r.index], (1, 2)) for r in self.rows])
 
     def rmv(self, lam: Float[Array, " m"]) -> Float[Array, "n d"]:
         """J^T lam, shape (n, d): a scatter-add of each row's entries."""
@@ -84,7 +83,7 @@ class Jacobian(eqx.Module):
         path's index lists every particle once too.
         """
         return jnp.concatenate(
-            [jnp.sum(w[r.index][..., None] * r.G**2, axis=(1, 2)) for r in self.rows]
+            [small_sum(w[r.index][..., None] * r.G**2, (1, 2)) for r in self.rows]
         )
 
     def superdiagonal(self, w: Float[Array, " n"]) -> Float[Array, " m-1"]:
