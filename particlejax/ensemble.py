@@ -241,7 +241,7 @@ def ensemble_to_file(
         member_files,
         write_members,
     )
-    from .integrate import RK4
+    from .integrate import RK4, _number
 
     if not isinstance(scene, Scene):
         raise TypeError(f"scene: expected a pj.Scene, got {type(scene).__name__}")
@@ -255,6 +255,8 @@ def ensemble_to_file(
         raise ValueError(f"chunk_members: must be >= 1, got {chunk_members}")
     if (vary is None) != (values is None):
         raise ValueError("vary and values: give both (a parameter sweep) or neither")
+    # Before they are digested below: a bad t1 or dt gets pj.simulate's error.
+    t1, dt = _number("t1", t1, positive=False), _number("dt", dt)
     b = _batch_size(states, values)
     k = min(int(chunk_members), b)
     batched_states = states.q.ndim == 3
@@ -271,8 +273,8 @@ def ensemble_to_file(
             "states": (states.q, states.v),
             "values": values,
             "vary": vary,
-            "t1": float(t1),
-            "dt": float(dt),
+            "t1": t1,
+            "dt": dt,
             "chunk_members": k,
             "solver": RK4() if solver is None else solver,
             "options": {

@@ -141,6 +141,27 @@ def test_bad_arguments_are_named(tmp_path, kwargs, error, message):
         pj.ensemble_to_file(scene, state0, T1, DT, tmp_path, **kwargs)
 
 
+@pytest.mark.parametrize(
+    "t1, dt, error, message",
+    [
+        ("1.0", DT, TypeError, "t1: expected a number"),
+        (T1, None, TypeError, "dt: expected a number"),
+        (T1, -DT, ValueError, "dt: must be a finite number > 0"),
+        (float("nan"), DT, ValueError, "t1: must be a finite number"),
+    ],
+)
+def test_bad_times_are_named_before_anything_is_written(
+    tmp_path, t1, dt, error, message
+):
+    """t1 and dt get pj.simulate's errors, not Python's float() one, and the
+    directory is not created."""
+    scene, state0 = pj.scenes.spring()
+    out = tmp_path / "run"
+    with pytest.raises(error, match=message):
+        pj.ensemble_to_file(scene, state0, t1, dt, out, chunk_members=1)
+    assert not out.exists()
+
+
 def test_the_readme_example_runs(tmp_path, monkeypatch):
     """The README's block, with the multi-process recipe's scene and states."""
     import re
