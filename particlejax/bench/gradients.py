@@ -1,7 +1,7 @@
 """Memory and time of gradients through long rollouts.
 
     python -m particlejax.bench.gradients [--steps 1000 10000 100000]
-        [--cases chain8 cloth10 mjx] [--diffrax] [--out FILE]
+        [--cases chain8 cloth10 mjx] [--mjx-steps 20 100] [--diffrax] [--out FILE]
 
 Cases (float64, dt = 1e-3, RK4, the loss on 100 saved frames: save_every = T / 100,
 so the saved rows are the same at every T and what grows is the adjoint's memory):
@@ -178,6 +178,14 @@ def main(argv: list[str] | None = None) -> int:
         action="store_true",
         help="also the gradient through diffrax.RecursiveCheckpointAdjoint",
     )
+    p.add_argument(
+        "--mjx-steps",
+        nargs="+",
+        type=float,
+        default=None,
+        help="the mjx case's numbers of steps in place of --steps (its reverse pass "
+        "takes about 1.5 s a step on a CPU: 1e3 steps run for half an hour)",
+    )
     p.add_argument("--out", default=None, help="write the results as JSON here")
     p.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     p.add_argument(
@@ -192,7 +200,13 @@ def main(argv: list[str] | None = None) -> int:
     rows, ok = [], True
     for case in args.cases:
         case_rows = []
-        for steps in (int(s) for s in args.steps):
+        counts = args.steps
+        if case == "mjx" and args.mjx_steps is not None:
+            counts = args.mjx_steps
+            print(
+                f"mjx: --mjx-steps {' '.join(f'{int(k)}' for k in counts)}, not --steps"
+            )
+        for steps in (int(s) for s in counts):
             fwd = _run(case, steps, "forward", args.repeats)
             if fwd.get("skipped"):
                 print(f"{case}: skipped (mujoco.mjx does not import)", flush=True)
