@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import functools
 import inspect
+import operator
 from collections.abc import Callable
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -22,10 +25,15 @@ def small_sum(x, axes=(-1,)):
     (an (m, 3) array summed over its last axis) costs several times the sum of its
     three columns, and such sums sit in every step of a cloth."""
     axes = sorted(a % x.ndim for a in axes)
-    if int(np.prod([x.shape[a] for a in axes])) > UNROLLED_SUM:
+    if not 0 < int(np.prod([x.shape[a] for a in axes])) <= UNROLLED_SUM:
         return jnp.sum(x, axis=tuple(axes))
     for a in reversed(axes):
-        x = sum(jnp.take(x, c, axis=a) for c in range(x.shape[a]))
+        # Static slices (their transposes are pads), not jnp.take's gathers
+        # (whose transposes are scatter-adds).
+        parts = [
+            jax.lax.index_in_dim(x, c, a, keepdims=False) for c in range(x.shape[a])
+        ]
+        x = functools.reduce(operator.add, parts)
     return x
 
 
