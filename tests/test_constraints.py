@@ -5,6 +5,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from jaxpr_walk import eqns
 
 import particlejax as pj
 from particlejax.multipliers import linearize
@@ -92,21 +93,11 @@ def _small_reductions(fn, *args):
     """The reduce_sum equations of fn's jaxpr (sub-jaxprs included) that sum
     over axes of at most 16 entries together."""
     found = []
-
-    def walk(jaxpr):
-        for eqn in jaxpr.eqns:
-            if eqn.primitive.name == "reduce_sum":
-                shape = eqn.invars[0].aval.shape
-                size = int(np.prod([shape[a] for a in eqn.params["axes"]]))
-                if size <= 16:
-                    found.append((shape, eqn.params["axes"]))
-            for p in eqn.params.values():
-                for sub in p if isinstance(p, (list, tuple)) else (p,):
-                    inner = getattr(sub, "jaxpr", None)
-                    if inner is not None:
-                        walk(getattr(inner, "jaxpr", inner))
-
-    walk(jax.make_jaxpr(fn)(*args).jaxpr)
+    for eqn in eqns(jax.make_jaxpr(fn)(*args).jaxpr):
+        if eqn.primitive.name == "reduce_sum":
+            shape = eqn.invars[0].aval.shape
+            if int(np.prod([shape[a] for a in eqn.params["axes"]])) <= 16:
+                found.append((shape, eqn.params["axes"]))
     return found
 
 

@@ -8,10 +8,10 @@ give the same gradient.
 
 import equinox as eqx
 import jax
-import jax.extend
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from jaxpr_walk import eqns as _eqns
 
 import particlejax as pj
 from particlejax import integrate
@@ -28,22 +28,6 @@ def _loss(scene, state0):
         return jnp.mean(traj.q[:, 1:] ** 2)
 
     return loss, diff
-
-
-def _subjaxprs(params):
-    for value in params.values():
-        for x in value if isinstance(value, tuple | list) else (value,):
-            if isinstance(x, jax.extend.core.ClosedJaxpr):
-                yield x.jaxpr
-            elif isinstance(x, jax.extend.core.Jaxpr):
-                yield x
-
-
-def _eqns(jaxpr):
-    for eqn in jaxpr.eqns:
-        yield eqn
-        for sub in _subjaxprs(eqn.params):
-            yield from _eqns(sub)
 
 
 def _stacked_per_step(jaxpr) -> int:

@@ -184,7 +184,7 @@ def main(argv: list[str] | None = None) -> int:
         type=float,
         default=None,
         help="the mjx case's numbers of steps in place of --steps (its reverse pass "
-        "takes about 1.5 s a step on a CPU: 1e3 steps run for half an hour)",
+        "is slow on a CPU: README, 'Gradients through a rollout')",
     )
     p.add_argument("--out", default=None, help="write the results as JSON here")
     p.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
