@@ -250,6 +250,37 @@ def test_a_substep_that_misses_the_tolerance_fails_the_step():
         pj.simulate(scene, state0, 0.5, 0.05, solver=solver)
 
 
+def test_projection_steps_never_raise_the_sum_of_squares():
+    # The line search judges a Newton step by |C|^2 (which a Newton direction of
+    # C descends), so each iteration's |C|^2 is at most the last one's, from
+    # predictors far off the manifold, and the iterations reach the tolerance.
+    from particlejax.integrators import _base
+    from particlejax.integrators.fast_projection import _fast_projection
+
+    scene, state0 = pj.scenes.cloth(6, 6)
+    scene = scene.resolved(3)
+    length = float(scene.constraints[1].length.min())
+    m = _base.residual(scene.constraints, state0.q).shape[0]
+    rng = np.random.default_rng(3)
+
+    @jax.jit
+    def squares(q):
+        out = []
+        for k in range(12):
+            c = _base.residual(
+                scene.constraints, _fast_projection(scene, q, 1e-12, k, 0.1)[0]
+            )
+            out.append(jnp.sum(c * c))
+        return jnp.stack(out)
+
+    for amplitude in (0.03, 0.3):
+        noise = rng.normal(size=state0.q.shape) * amplitude * length
+        s = np.asarray(squares(state0.q + jnp.asarray(noise)))
+        assert s[1] < s[0]
+        assert np.all(np.diff(s) <= 1e-12 * s[0]), s
+        assert s[-1] <= m * 1e-12**2, s  # max |C| <= 1e-12 in every row
+
+
 def test_loosened_cg_stops_early_and_direct_solvers_stay_exact():
     scene, state0 = pj.scenes.cloth(6, 6, multipliers=pj.CG())
     scene = scene.resolved(3)

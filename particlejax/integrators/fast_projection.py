@@ -136,39 +136,48 @@ def _fast_projection(scene, q, tol, max_iters, solve_rtol=None):
     the iterations of their multiplier solves, summed (`Info.iterations`).
 
     Each step is shortened (halved, at most `HALVINGS` times) until it lowers
-    max |C|: from a predictor far from the manifold (rods that turn by a large
-    angle in one step, a buckling cloth) the full Newton step can overshoot and
-    cycle."""
+    the sum of squares of C: from a predictor far from the manifold (rods that
+    turn by a large angle in one step, a buckling cloth) the full Newton step can
+    overshoot and cycle. The step is judged by |C|^2, which a Newton direction
+    of C always descends, not by max |C| (the stopping rule): near `tol` on a
+    taut cloth the max-norm rejected most full steps, and the iterations crept
+    by halved steps (more Newton iterations and halvings; README, "Large
+    steps")."""
     w = scene.inverse_mass[:, None]
-    size = lambda q: jnp.max(jnp.abs(_base.residual(scene.constraints, q)))
+
+    def sizes(q):
+        c = _base.residual(scene.constraints, q)
+        return jnp.max(jnp.abs(c)), jnp.sum(c * c)
 
     def cond(carry):
-        _, err, k, _ = carry
+        _, err, _, k, _ = carry
         return (err > tol) & (k < max_iters) & jnp.isfinite(err)
 
     def body(carry):
-        q, err, k, solves = carry
+        q, _, square, k, solves = carry
         jac = _base.jacobian(scene, q)
         x, info = _base.solve(scene, jac, jac.C, solve_rtol)
         dq = w * jac.rmv(x)
 
         def shorter(c):
-            alpha, _, _, j = c
+            alpha, _, _, _, j = c
             alpha = 0.5 * alpha
-            return alpha, q - alpha * dq, size(q - alpha * dq), j + 1
+            return alpha, q - alpha * dq, *sizes(q - alpha * dq), j + 1
 
         def worse(c):
-            _, _, e, j = c
-            return (e >= err) & (j < HALVINGS)
+            _, _, _, s, j = c
+            # `not s < square` rather than `s >= square`: a NaN is worse too.
+            return ~(s < square) & (j < HALVINGS)
 
         one = jnp.ones((), q.dtype)
-        _, q, e, _ = jax.lax.while_loop(
-            worse, shorter, (one, q - dq, size(q - dq), jnp.array(0))
+        _, q, e, s, _ = jax.lax.while_loop(
+            worse, shorter, (one, q - dq, *sizes(q - dq), jnp.array(0))
         )
-        return q, e, k + 1, solves + info.iterations.astype(solves.dtype)
+        return q, e, s, k + 1, solves + info.iterations.astype(solves.dtype)
 
     zero = jnp.array(0)
-    return jax.lax.while_loop(cond, body, (q, size(q), zero, zero))
+    q, err, _, k, solves = jax.lax.while_loop(cond, body, (q, *sizes(q), zero, zero))
+    return q, err, k, solves
 
 
 HALVINGS = 6
