@@ -264,18 +264,16 @@ def test_projection_steps_never_raise_the_sum_of_squares():
     rng = np.random.default_rng(3)
 
     @jax.jit
-    def squares(q):
-        out = []
-        for k in range(12):
-            c = _base.residual(
-                scene.constraints, _fast_projection(scene, q, 1e-12, k, 0.1)[0]
-            )
-            out.append(jnp.sum(c * c))
-        return jnp.stack(out)
+    def square(q, k):  # |C|^2 after k iterations (k traced: one compile)
+        c = _base.residual(
+            scene.constraints, _fast_projection(scene, q, 1e-12, k, 0.1)[0]
+        )
+        return jnp.sum(c * c)
 
     for amplitude in (0.03, 0.3):
         noise = rng.normal(size=state0.q.shape) * amplitude * length
-        s = np.asarray(squares(state0.q + jnp.asarray(noise)))
+        q = state0.q + jnp.asarray(noise)
+        s = np.asarray([square(q, k) for k in range(12)])
         assert s[1] < s[0]
         assert np.all(np.diff(s) <= 1e-12 * s[0]), s
         assert s[-1] <= m * 1e-12**2, s  # max |C| <= 1e-12 in every row
