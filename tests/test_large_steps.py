@@ -252,31 +252,49 @@ def test_a_substep_that_misses_the_tolerance_fails_the_step():
 
 def test_projection_steps_never_raise_the_sum_of_squares():
     # The line search judges a Newton step by |C|^2 (which a Newton direction of
-    # C descends), so each iteration's |C|^2 is at most the last one's, from
-    # predictors far off the manifold, and the iterations reach the tolerance.
+    # C descends), so each iteration's |C|^2 is at most the last one's, and the
+    # iterations reach the tolerance: on a cloth from predictors far off the
+    # manifold, and on a rope between two fixed ends, nearly straight (J W J^T
+    # nearly singular: its full first Newton step moves the rope far across and
+    # raises |C|^2 by 1e2 to 1e6).
     from particlejax.integrators import _base
     from particlejax.integrators.fast_projection import _fast_projection
 
-    scene, state0 = pj.scenes.cloth(6, 6)
-    scene = scene.resolved(3)
-    length = float(scene.constraints[1].length.min())
-    m = _base.residual(scene.constraints, state0.q).shape[0]
-    rng = np.random.default_rng(3)
+    def squares(scene, q, iterations):
+        @jax.jit
+        def square(q, k):  # |C|^2 after k iterations (k traced: one compile)
+            c = _base.residual(
+                scene.constraints, _fast_projection(scene, q, 1e-12, k, 0.1)[0]
+            )
+            return jnp.sum(c * c)
 
-    @jax.jit
-    def square(q, k):  # |C|^2 after k iterations (k traced: one compile)
-        c = _base.residual(
-            scene.constraints, _fast_projection(scene, q, 1e-12, k, 0.1)[0]
-        )
-        return jnp.sum(c * c)
+        return np.asarray([square(q, k) for k in range(iterations + 1)])
 
-    for amplitude in (0.03, 0.3):
-        noise = rng.normal(size=state0.q.shape) * amplitude * length
-        q = state0.q + jnp.asarray(noise)
-        s = np.asarray([square(q, k) for k in range(12)])
+    def check(s, m):
         assert s[1] < s[0]
         assert np.all(np.diff(s) <= 1e-12 * s[0]), s
         assert s[-1] <= m * 1e-12**2, s  # max |C| <= 1e-12 in every row
+
+    cloth, state0 = pj.scenes.cloth(6, 6)
+    cloth = cloth.resolved(3)
+    length = float(cloth.constraints[1].length.min())
+    m = _base.residual(cloth.constraints, state0.q).shape[0]
+    rng = np.random.default_rng(3)
+    for amplitude in (0.03, 0.3):
+        noise = rng.normal(size=state0.q.shape) * amplitude * length
+        check(squares(cloth, state0.q + jnp.asarray(noise), 11), m)
+
+    n = 8
+    ends = jnp.array([jnp.inf])
+    rope = pj.Scene(
+        jnp.concatenate([ends, jnp.ones(n - 1), ends]),
+        [pj.Gravity([0.0, -9.81])],
+        [pj.Rod(np.arange(n), np.arange(1, n + 1), 1.0)],
+    ).resolved(2)
+    for slack in (1e-3, 1e-2):
+        x = np.linspace(0.0, n * (1 - slack), n + 1)
+        y = np.r_[0.0, 1e-6 * rng.normal(size=n - 1), 0.0]
+        check(squares(rope, jnp.asarray(np.stack([x, y], 1)), 6), n)
 
 
 def test_loosened_cg_stops_early_and_direct_solvers_stay_exact():
