@@ -78,6 +78,7 @@ RTOL, ATOL = 1e-6, 1e-8  # the adaptive solvers' defaults
 # rod cloth: RK4 needs dt ~ 1e-3 there and still blows up on big cloths).
 LARGE_STEPS = {"cloth": 1 / 60}
 LARGE_STEP_STRAIN = 1e-3  # the rod strain the default fast-projection holds
+LARGE_STEP_ITERATIONS = 1000  # its Newton iterations a sub-step before it fails
 
 # Scene parameters the command line sets by an option of its own, not -p.
 OWN_OPTIONS = {"multipliers": "--multipliers", "solver": "--multipliers"}
@@ -706,7 +707,9 @@ def _large_step_solver(scene, dt: float):
     rho = dt * dt * tension / (float(np.min(mass)) * length)
     return pj.FastProjection(
         tol=LARGE_STEP_STRAIN * length,
-        max_iters=100,
+        # A taut cloth's rare hard sub-steps creep to tol by damped steps: 100
+        # stopped the 100x100 cloth at t = 0.42-0.53 s, 1000 holds it 10 s.
+        max_iters=LARGE_STEP_ITERATIONS,
         substeps=max(1, math.ceil(math.sqrt(rho / 0.4))),
         solve_rtol=0.1,
     )

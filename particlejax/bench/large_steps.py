@@ -44,7 +44,7 @@ def fast_projection(
     seconds: float,
     strain: float,
     repeats: int,
-    max_iters=100,
+    max_iters=1000,
     substeps=10,
     solve_rtol=0.1,
     multipliers="auto",
@@ -238,7 +238,7 @@ def main(argv=None) -> int:
     p.add_argument("--substeps", type=int, nargs="+", default=[10])
     p.add_argument("--solve-rtol", type=float, default=0.1)
     p.add_argument("--repeats", type=int, default=1)
-    p.add_argument("--max-iters", type=int, default=100)
+    p.add_argument("--max-iters", type=int, default=1000)
     p.add_argument(
         "--multipliers",
         nargs="+",
