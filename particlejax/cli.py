@@ -707,8 +707,8 @@ def _large_step_solver(scene, dt: float):
     rho = dt * dt * tension / (float(np.min(mass)) * length)
     return pj.FastProjection(
         tol=LARGE_STEP_STRAIN * length,
-        # A taut cloth's rare hard sub-steps creep to tol by damped steps: 100
-        # stopped the 100x100 cloth at t = 0.42-0.53 s, 1000 holds it 10 s.
+        # A taut cloth's rare hard sub-steps creep to tol by halved steps and
+        # need far more iterations than the rest (README, "Large steps").
         max_iters=LARGE_STEP_ITERATIONS,
         substeps=max(1, math.ceil(math.sqrt(rho / 0.4))),
         solve_rtol=0.1,

@@ -60,7 +60,7 @@ class FastProjection(_base.AbstractProjection):
     solves them as the scene's solver is configured. Cloths at frame rate:
     `pj.FastProjection(tol=1e-3 * length, substeps=10, solve_rtol=0.1,
     max_iters=1000)` (README, "Large steps": a taut cloth's hardest sub-steps
-    need hundreds of iterations, most need one or two).
+    need far more iterations than the rest).
 
     Not differentiable (`jax.grad` and `jax.jvp` raise a ValueError that says
     why): the iteration's limit is not the root of one equation, so there is
