@@ -119,12 +119,38 @@ def test_rods_are_projected_to_tol_every_step():
 
 
 def test_full_jacobian_with_gmres_agrees_where_both_are_exact():
-    # Undamped springs: the potential's Hessian is the whole Jacobian, so the CG
-    # and GMRES systems are the same (up to the springs' Gauss-Newton part, which
-    # is exact along a spring on a line).
-    cg = spring_x(pj.LinearlyImplicitEuler(rtol=1e-13), 0.05, 20, kd=0.0)
-    full = pj.LinearlyImplicitEuler(jacobian="full", rtol=1e-13)
-    np.testing.assert_allclose(spring_x(full, 0.05, 20, kd=0.0), cg, atol=1e-12)
+    # An undamped spring that turns as it swings (w dt = 5, stretched all
+    # along): the potential path's Hessian keeps the springs' geometric part
+    # where they are stretched, so it is the whole Jacobian of the forces, and
+    # CG's step is the exact first Newton step that GMRES takes on
+    # jax.linearize's Jacobian.
+    # (With the Gauss-Newton part alone the two differ by 0.35 m after one step:
+    # the spring stretched by 12% as it turned.)
+    scene, s0 = pj.scenes.spring(ks=KS, stretch=0.1)
+    s0 = pj.State(s0.q, jnp.array([[0.0, 0.0], [0.0, 10.0]]))
+    x = {}
+    for jacobian in ("potential", "full"):
+        solver = pj.LinearlyImplicitEuler(jacobian=jacobian, rtol=1e-13)
+        x[jacobian] = np.asarray(pj.simulate(scene, s0, 0.25, 0.05, solver=solver).q)
+    assert np.all(np.linalg.norm(x["full"][:, 1], axis=-1) > 1.0)  # stretched
+    np.testing.assert_allclose(x["potential"], x["full"], rtol=0, atol=1e-12)
+
+
+def test_spring_cloth_at_frame_rate_stretches_no_more_than_rk4_at_fine_steps():
+    # RK4 at 1/80 of a frame (well inside its limit) is the reference. Without
+    # the springs' geometric stiffness the frame-rate step stretched this cloth
+    # to 4.9e-3 against RK4's 1.1e-3 (and the 32x32 cloth by 300%).
+    scene, s0 = stiff_cloth()
+    springs = scene.forces[1]
+
+    def strain(q):
+        length = jnp.linalg.norm(q[:, springs.i] - q[:, springs.j], axis=-1)
+        return float(jnp.max(jnp.abs(length / springs.rest - 1)))
+
+    dt = 1 / 60
+    reference = pj.simulate(scene, s0, 2.0, dt / 80, save_every=80)
+    traj = pj.simulate(scene, s0, 2.0, dt, solver=pj.LinearlyImplicitEuler())
+    assert strain(traj.q) <= 2 * strain(reference.q)
 
 
 class Swirl(pj.Force):

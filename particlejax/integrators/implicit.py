@@ -36,11 +36,13 @@ class LinearlyImplicitEuler(_base.AbstractProjection):
       potential, as in the catalog's cloths and jelly): K = -Hess U of the
       scene's potential energy, D the full df/dv; the position derivative of
       the damping is left out, as Baraff and Witkin leave it. A `Springs`
-      block's Hessian is taken as its Gauss-Newton part, G^T ks G with G the
-      Jacobian of the extensions |l| - rest (a jvp and its transpose): the
-      part left out, ks (|l| - rest) Hess |l|, is negative across a compressed
-      spring and makes the matrix indefinite (a falling cloth's shear springs:
-      CG then fails), and is only ks times the strain across a stretched one.
+      block's Hessian, G^T ks G + ks g Hess |l| with g = |l| - rest and G its
+      Jacobian, is taken with its geometric part ks g Hess |l| clamped at
+      g >= 0: kept across a stretched spring (the stiffness against turning
+      it; without it a taut spring that turns within a step stretches, as
+      the frame-rate spring cloths did by 20-300%: README, "Stiff springs"),
+      left out across a compressed one, where it is negative and would make
+      the matrix indefinite (a falling cloth's shear springs: CG then fails).
       The matrix M + h^2 H - h D is then symmetric positive definite and
       `lineax.CG` solves it (for u = M^(1/2) dv, so the masses precondition
       it), warm-started from the last step's solution.
@@ -226,21 +228,30 @@ def _linearised(scene, jacobian, t, q0, v0, h, free, root_m):
     if jacobian == "potential":
         springs = [f for f in scene.forces if isinstance(f, Springs)]
 
-        def energy(q):  # every potential but the springs'
+        # Springs, U = sum ks/2 g^2 with g = |l| - rest: Hess U = G^T ks G +
+        # ks g Hess |l|, G = dg/dq. The Gauss-Newton part is a jvp and its
+        # transpose (`_gauss_newton`); the geometric part is kept where the
+        # spring is stretched (g > 0: it resists turning the spring, which
+        # otherwise stretches it within a step) and left out where it is
+        # compressed (g < 0: negative, the matrix indefinite, CG broken, as on a
+        # falling cloth's shear springs): the Hessian of sum c |l| at q0 with
+        # c = ks max(g(q0), 0) held fixed.
+        tension = [
+            f.ks * jnp.maximum(f._extension(q0)[1] - f.rest, 0.0) for f in springs
+        ]
+
+        def energy(q):  # the other potentials, and the springs' geometric part
             total = jnp.zeros((), q.dtype)
             for force in scene.forces:
                 skip = any(force is s for s in springs)
                 u = None if skip else force.potential_at(t, q, scene.mass)
                 if u is not None:
                     total = total + u
+            for f, c in zip(springs, tension, strict=True):
+                total = total + jnp.sum(c * f._extension(q)[1])
             return total
 
         _, hessian = jax.linearize(jax.grad(energy), q0)
-        # Springs, U = sum ks/2 g^2 with g = |l| - rest: the Gauss-Newton part of
-        # their Hessian, G^T ks G with G = dg/dq (a jvp and its transpose). It
-        # leaves out ks g Hess g, which across a compressed spring is negative
-        # (the matrix indefinite, CG broken, as on a falling cloth) and across a
-        # stretched one is ks times the strain.
         extensions = [_gauss_newton(f, q0) for f in springs]
         f0, damping = jax.linearize(lambda v: _forces(scene, t, q0, v), v0)
 
