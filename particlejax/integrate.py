@@ -780,6 +780,12 @@ def _plan(
     )
     solver = RK4() if solver is None else solver
     _check_driven(scene, solver)
+    # A position-level integrator prepares what it builds from the concrete scene
+    # (the linearly implicit step's assembly), as Scene.resolved does for the
+    # multiplier solver, before anything is traced.
+    prepared = getattr(solver, "prepared", None)
+    if callable(prepared):
+        solver = prepared(scene, state0)
     if isinstance(solver, diffrax.SemiImplicitEuler):
         once_per((scene, state0), "separable", lambda: _check_separable(scene, state0))
     controller = stepsize_controller

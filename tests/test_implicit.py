@@ -6,6 +6,7 @@ finite differences, and the rollout features (throw=False, save_every,
 ensemble, float32, the CLI) working unchanged. float64 unless said.
 """
 
+import functools
 import math
 import sys
 
@@ -153,6 +154,39 @@ def test_spring_cloth_at_frame_rate_stretches_no_more_than_rk4_at_fine_steps():
     assert strain(traj.q) <= 2 * strain(reference.q)
 
 
+@pytest.mark.parametrize("name", ["cloth", "jelly"])
+def test_direct_solve_agrees_with_cg(name):
+    # The assembled matrix (coloured probing of the autodiff product) and its
+    # block Cholesky against CG at a tight tolerance on the same matrix-free
+    # product: a pinned 3-D spring cloth, and the 2-D jelly with its floor.
+    if name == "cloth":
+        scene, s0 = stiff_cloth(5, 5, ks=1e4)
+    else:
+        scene, s0 = pj.scenes.jelly()
+    direct = pj.LinearlyImplicitEuler(linear_solve="direct")
+    cg = pj.LinearlyImplicitEuler(linear_solve="iterative", rtol=1e-12)
+    a = pj.simulate(scene, s0, 1.0, 1 / 60, solver=direct)
+    b = pj.simulate(scene, s0, 1.0, 1 / 60, solver=cg)
+    assert float(jnp.max(jnp.abs(a.q - s0.q))) > 0.1  # it moved
+    np.testing.assert_allclose(a.q, b.q, rtol=0, atol=1e-9)
+
+
+def test_the_direct_solve_is_the_default_where_the_couplings_are_known():
+    scene, s0 = stiff_cloth()
+    resolved = scene.resolved(3)
+    assert pj.LinearlyImplicitEuler().prepared(resolved, s0).assembly is not None
+    # CG's options asked for, or a force of unknown coupling: CG.
+    solver = pj.LinearlyImplicitEuler(rtol=1e-6)
+    assert solver.prepared(resolved, s0).assembly is None
+    bowl = pj.Potential(lambda q: 0.5 * jnp.sum(q**2))
+    other = pj.Scene(scene.mass, [*scene.forces, bowl], scene.constraints)
+    assert pj.LinearlyImplicitEuler().prepared(other, s0).assembly is None
+    with pytest.raises(ValueError, match="linear_solve='direct'.*Potential"):
+        pj.simulate(
+            other, s0, 0.1, 0.05, solver=pj.LinearlyImplicitEuler(linear_solve="direct")
+        )
+
+
 class Swirl(pj.Force):
     """A non-conservative force, F = c (-y, x): no potential, so the default is
     the full Jacobian (GMRES)."""
@@ -195,11 +229,14 @@ def test_save_every_ensemble_and_float32():
     np.testing.assert_allclose(batch.q[0], every.q, rtol=0, atol=1e-10)
     with jax.enable_x64(False):
         scene, s0 = stiff_cloth(3, 3, ks=1e4)
-        traj = pj.simulate(scene, s0, 0.5, 0.05, solver=pj.LinearlyImplicitEuler())
-        assert traj.q.dtype == jnp.float32
-        # The float32 CG stops at rtol 3.4e-4 (eps**0.5) a step: centimetres
-        # after 10 stiff steps of a motion of 0.25 m, not a different motion.
-        np.testing.assert_allclose(traj.q, every.q, atol=2e-2)
+        for linear_solve, atol in (("direct", 1e-4), ("iterative", 2e-2)):
+            solver = pj.LinearlyImplicitEuler(linear_solve=linear_solve)
+            traj = pj.simulate(scene, s0, 0.5, 0.05, solver=solver)
+            assert traj.q.dtype == jnp.float32
+            # The float32 CG stops at rtol 3.4e-4 (eps**0.5) a step: centimetres
+            # after 10 stiff steps of a motion of 0.25 m, not a different motion;
+            # the refined block Cholesky is exact to float32's rounding.
+            np.testing.assert_allclose(traj.q, every.q, atol=atol)
 
 
 def test_driven_constraints_are_refused():
@@ -210,7 +247,14 @@ def test_driven_constraints_are_refused():
 
 @pytest.mark.parametrize(
     "kwargs",
-    [dict(jacobian="exact"), dict(rtol=-1.0), dict(max_steps=0), dict(tol=0.0)],
+    [
+        dict(jacobian="exact"),
+        dict(linear_solve="lu"),
+        dict(linear_solve="direct", rtol=1e-6),
+        dict(rtol=-1.0),
+        dict(max_steps=0),
+        dict(tol=0.0),
+    ],
 )
 def test_bad_options_are_refused(kwargs):
     with pytest.raises(ValueError, match="LinearlyImplicitEuler"):
@@ -220,7 +264,7 @@ def test_bad_options_are_refused(kwargs):
 PARAMETERS = {"ks": 60.0, "kd": 0.3, "rest": 1.1, "mass": 0.7, "g": 9.81}
 
 
-def _loss(p):
+def _loss(p, linear_solve="iterative"):
     """A 3 x 3 spring cloth hung by two pinned corners, built from p (rest scales
     every rest length, so the start is stretched or slack), over 0.5 s."""
     x, z = np.meshgrid(np.arange(3.0), np.arange(3.0))
@@ -237,16 +281,19 @@ def _loss(p):
         ],
         [pj.Pin([0, 2], q0[np.array([0, 2])])],
     )
-    solver = pj.LinearlyImplicitEuler(rtol=1e-14)
+    rtol = 1e-14 if linear_solve == "iterative" else None
+    solver = pj.LinearlyImplicitEuler(linear_solve=linear_solve, rtol=rtol)
     traj = pj.simulate(scene, pj.State(q0), 0.5, 0.05, solver=solver)
     w = jnp.asarray(np.random.default_rng(0).normal(size=traj.q.shape))
     return jnp.sum(w * traj.q) + 0.1 * jnp.sum(w * traj.v)
 
 
-def test_gradients_match_central_differences():
+@pytest.mark.parametrize("linear_solve", ["direct", "iterative"])
+def test_gradients_match_central_differences(linear_solve):
     p = {k: jnp.asarray(v) for k, v in PARAMETERS.items()}
-    f = jax.jit(_loss)
-    grad = jax.jit(jax.grad(_loss))(p)
+    loss = functools.partial(_loss, linear_solve=linear_solve)
+    f = jax.jit(loss)
+    grad = jax.jit(jax.grad(loss))(p)
     for key, value in PARAMETERS.items():
         h = 1e-5 * max(1.0, abs(value))
         fd = (float(f({**p, key: p[key] + h})) - float(f({**p, key: p[key] - h}))) / (

@@ -139,6 +139,12 @@ class AbstractProjection(diffrax.AbstractSolver):
         (whose state diffrax saves)."""
         raise NotImplementedError
 
+    def prepared(self, scene: Scene, state0: State) -> AbstractProjection:
+        """This solver ready for this resolved scene: `pj.simulate` calls it
+        once, on the concrete scene, before anything is traced (as
+        `Scene.resolved` prepares the multiplier solver). Itself by default."""
+        return self
+
     def _warm_start(self, scene: Scene, y0: State):
         """What the first sub-step of a rollout starts from (None: nothing)."""
         return None

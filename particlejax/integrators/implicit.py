@@ -13,7 +13,7 @@ import lineax as lx
 from ..constraints import Pin
 from ..forces import Drag, Springs
 from ..state import State
-from . import _base
+from . import _assembled, _base
 from .fast_projection import _no_reverse
 
 
@@ -85,11 +85,13 @@ class LinearlyImplicitEuler(_base.AbstractProjection):
     """
 
     jacobian: str | None = eqx.field(static=True, default=None)
+    linear_solve: str | None = eqx.field(static=True, default=None)
     rtol: float | None = eqx.field(static=True, default=None)
     atol: float | None = eqx.field(static=True, default=None)
     max_steps: int | None = eqx.field(static=True, default=None)
     tol: float | None = eqx.field(static=True, default=None)
     max_iters: int = eqx.field(static=True, default=50)
+    assembly: _assembled.Assembly | None = None
 
     def __check_init__(self):
         name = "LinearlyImplicitEuler"
@@ -97,6 +99,17 @@ class LinearlyImplicitEuler(_base.AbstractProjection):
             raise ValueError(
                 f"{name}.jacobian: expected 'potential', 'full' or None, got "
                 f"{self.jacobian!r}"
+            )
+        if self.linear_solve not in (None, "direct", "iterative"):
+            raise ValueError(
+                f"{name}.linear_solve: expected 'direct', 'iterative' or None, got "
+                f"{self.linear_solve!r}"
+            )
+        iterative = (self.rtol, self.atol, self.max_steps) != (None, None, None)
+        if self.linear_solve == "direct" and iterative:
+            raise ValueError(
+                f"{name}: rtol, atol and max_steps are the iterative solve's; "
+                "linear_solve='direct' takes none of them"
             )
         for field in ("rtol", "atol"):
             x = getattr(self, field)
@@ -125,6 +138,35 @@ class LinearlyImplicitEuler(_base.AbstractProjection):
             )
         return jnp.zeros_like(y0.q)  # the last step's solution: the next's guess
 
+    def prepared(self, scene, state0):
+        """This step with the direct solve's `Assembly` attached where it is
+        used (`_assembled`): from the forces' particle indices, concrete here."""
+        if self.assembly is not None or self.linear_solve == "iterative":
+            return self
+        iterative = (self.rtol, self.atol, self.max_steps) != (None, None, None)
+        if self.linear_solve is None and iterative:
+            return self  # CG's or GMRES's options given: the iterative solve
+        jacobian = self.jacobian or _default_jacobian(scene, state0.q)
+        pairs = _assembled.couplings(scene) if jacobian == "potential" else None
+        if pairs is None:
+            if self.linear_solve == "direct":
+                raise ValueError(
+                    "solver: pj.LinearlyImplicitEuler(linear_solve='direct') "
+                    "assembles the step's matrix from the forces' couplings, known "
+                    "for Gravity, Drag, Tether, Floor and Springs (concrete "
+                    'indices) with jacobian="potential"; this scene has '
+                    + _unknown_coupling(scene, jacobian)
+                    + ". Use linear_solve='iterative' (CG or GMRES)"
+                )
+            return self
+        n, d = state0.q.shape
+        return eqx.tree_at(
+            lambda s: s.assembly,
+            self,
+            _assembled.assembly(pairs, n, d),
+            is_leaf=lambda x: x is None,
+        )
+
     def step(self, terms, t0, t1, y0, args, solver_state, made_jump):
         del made_jump, args
         scene = _base.scene_of(terms, "LinearlyImplicitEuler")
@@ -138,6 +180,16 @@ class LinearlyImplicitEuler(_base.AbstractProjection):
         root_m = jnp.sqrt(jnp.where(free > 0, scene.mass[:, None], 1.0))
         jacobian = self.jacobian or _default_jacobian(scene, q0)
         matvec, rhs = _linearised(scene, jacobian, t1, q0, v0, h, free, root_m)
+        if self.assembly is not None:
+            u = _assembled.solve(self.assembly, matvec, rhs)
+            # Not finite: the matrix was not positive definite (or the step's
+            # forces were not finite): this step's failure.
+            result = diffrax.RESULTS.where(
+                jnp.all(jnp.isfinite(u)),
+                diffrax.RESULTS.successful,
+                diffrax.RESULTS.nonlinear_divergence,
+            )
+            return self._finish(scene, h, q0, v0, y0, free * u / root_m, u, result)
         eps = float(jnp.finfo(dtype).eps)
         rtol = eps**0.5 if self.rtol is None else self.rtol
         # An absolute floor on the scale of the right-hand side: lineax tests each
@@ -164,6 +216,11 @@ class LinearlyImplicitEuler(_base.AbstractProjection):
             diffrax.RESULTS.successful,
             diffrax.RESULTS.nonlinear_max_steps_reached,
         )
+        return self._finish(scene, h, q0, v0, y0, dv, sol.value, result)
+
+    def _finish(self, scene, h, q0, v0, y0, dv, u, result):
+        """The step from its velocity change dv: q1 = q0 + h (v0 + dv), then
+        the projection onto the constraints other than pins."""
         v1 = v0 + dv
         q1 = q0 + h * v1
         if _projected(scene):
@@ -177,7 +234,7 @@ class LinearlyImplicitEuler(_base.AbstractProjection):
                 result == diffrax.RESULTS.successful, _base.outcome(error, tol), result
             )
         y1 = State(q1, v1)
-        return y1, None, dict(y0=y0, y1=y1), sol.value, result
+        return y1, None, dict(y0=y0, y1=y1), u, result
 
 
 def _free(scene, q):
@@ -188,6 +245,16 @@ def _free(scene, q):
         if isinstance(c, Pin):
             fixed = fixed.at[c.i].set(True)
     return jnp.where(fixed, 0.0, 1.0).astype(q.dtype)[:, None]
+
+
+def _unknown_coupling(scene, jacobian) -> str:
+    """What keeps the direct solve from this scene, in words."""
+    if jacobian != "potential":
+        return f'jacobian="{jacobian}"'
+    for force in scene.forces:
+        if type(force) not in (*_assembled.UNCOUPLED, Springs):
+            return f"a {type(force).__name__} force"
+    return "a Springs block with traced particle indices"
 
 
 def _projected(scene) -> bool:
