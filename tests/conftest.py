@@ -32,6 +32,7 @@ SLOW = (
     "test_fixed_steps.py::test_reverse_memory_grows_slower_than_the_steps",
     "test_implicit.py::test_save_every_ensemble_and_float32",
     "test_implicit.py::test_gradients_match_central_differences",
+    "test_implicit.py::test_direct_solve_agrees_with_cg",
     "test_large_steps.py::test_rattle_gradients_match_central_differences",
     "test_large_steps.py::test_rattle_blow_up_is_reported_not_a_nan_gradient",
     "test_large_steps.py::test_cloth_at_frame_rate_fast_projection_holds_where_rk4",

@@ -137,6 +137,35 @@ def test_full_jacobian_with_gmres_agrees_where_both_are_exact():
     np.testing.assert_allclose(x["potential"], x["full"], rtol=0, atol=1e-12)
 
 
+def test_newton_steps_converge_to_backward_euler():
+    # One step of a stretched spring turning fast (w dt = 5) against backward
+    # Euler's equation m (v1 - v0) = h f(q0 + h v1) solved by scipy's root (lm),
+    # with the spring force written out here: the Newton steps close in on it.
+    from scipy.optimize import root
+
+    h, ks = 0.05, KS
+    scene, s0 = pj.scenes.spring(ks=ks, stretch=0.1)
+    v0 = np.array([0.0, 10.0])
+    q0 = np.asarray(s0.q[1])
+
+    def residual(v1):
+        x = q0 + h * v1
+        r = np.linalg.norm(x)
+        return (v1 - v0) - h * (-ks * (r - 1.0) * x / r)
+
+    exact = root(residual, v0, method="lm", tol=1e-14).x
+    assert np.max(np.abs(residual(exact))) < 1e-10
+    s0 = pj.State(s0.q, jnp.array([[0.0, 0.0], v0]))
+    errors = []
+    for steps in (1, 2, 8):
+        solver = pj.LinearlyImplicitEuler(newton_steps=steps)
+        v1 = np.asarray(pj.simulate(scene, s0, h, h, solver=solver).v[-1, 1])
+        errors.append(float(np.max(np.abs(v1 - exact))))
+    assert errors[0] > 1.0  # one linearised step is far off at w dt = 5
+    assert errors[1] < errors[0] / 2, errors
+    assert errors[2] < 1e-9, errors
+
+
 def test_spring_cloth_at_frame_rate_stretches_no_more_than_rk4_at_fine_steps():
     # RK4 at 1/80 of a frame (well inside its limit) is the reference. Without
     # the springs' geometric stiffness the frame-rate step stretched this cloth
@@ -169,6 +198,13 @@ def test_direct_solve_agrees_with_cg(name):
     b = pj.simulate(scene, s0, 1.0, 1 / 60, solver=cg)
     assert float(jnp.max(jnp.abs(a.q - s0.q))) > 0.1  # it moved
     np.testing.assert_allclose(a.q, b.q, rtol=0, atol=1e-9)
+    # Under pj.ensemble (vmap over start states) too.
+    nudged = pj.State(s0.q, s0.v.at[-1, 1].set(0.5))
+    states = jax.tree.map(lambda *x: jnp.stack(x), s0, nudged)
+    batch = pj.ensemble(scene, states, 1.0, 1 / 60, solver=direct)
+    np.testing.assert_allclose(batch.q[0], a.q, rtol=0, atol=1e-12)
+    alone = pj.simulate(scene, nudged, 1.0, 1 / 60, solver=direct)
+    np.testing.assert_allclose(batch.q[1], alone.q, rtol=0, atol=1e-12)
 
 
 def test_the_direct_solve_is_the_default_where_the_couplings_are_known():
@@ -251,6 +287,7 @@ def test_driven_constraints_are_refused():
         dict(jacobian="exact"),
         dict(linear_solve="lu"),
         dict(linear_solve="direct", rtol=1e-6),
+        dict(newton_steps=0),
         dict(rtol=-1.0),
         dict(max_steps=0),
         dict(tol=0.0),
@@ -264,7 +301,7 @@ def test_bad_options_are_refused(kwargs):
 PARAMETERS = {"ks": 60.0, "kd": 0.3, "rest": 1.1, "mass": 0.7, "g": 9.81}
 
 
-def _loss(p, linear_solve="iterative"):
+def _loss(p, linear_solve="iterative", newton_steps=1):
     """A 3 x 3 spring cloth hung by two pinned corners, built from p (rest scales
     every rest length, so the start is stretched or slack), over 0.5 s."""
     x, z = np.meshgrid(np.arange(3.0), np.arange(3.0))
@@ -282,16 +319,22 @@ def _loss(p, linear_solve="iterative"):
         [pj.Pin([0, 2], q0[np.array([0, 2])])],
     )
     rtol = 1e-14 if linear_solve == "iterative" else None
-    solver = pj.LinearlyImplicitEuler(linear_solve=linear_solve, rtol=rtol)
+    solver = pj.LinearlyImplicitEuler(
+        linear_solve=linear_solve, rtol=rtol, newton_steps=newton_steps
+    )
     traj = pj.simulate(scene, pj.State(q0), 0.5, 0.05, solver=solver)
     w = jnp.asarray(np.random.default_rng(0).normal(size=traj.q.shape))
     return jnp.sum(w * traj.q) + 0.1 * jnp.sum(w * traj.v)
 
 
-@pytest.mark.parametrize("linear_solve", ["direct", "iterative"])
-def test_gradients_match_central_differences(linear_solve):
+@pytest.mark.parametrize(
+    "linear_solve, newton_steps", [("direct", 1), ("iterative", 1), ("direct", 2)]
+)
+def test_gradients_match_central_differences(linear_solve, newton_steps):
     p = {k: jnp.asarray(v) for k, v in PARAMETERS.items()}
-    loss = functools.partial(_loss, linear_solve=linear_solve)
+    loss = functools.partial(
+        _loss, linear_solve=linear_solve, newton_steps=newton_steps
+    )
     f = jax.jit(loss)
     grad = jax.jit(jax.grad(loss))(p)
     for key, value in PARAMETERS.items():

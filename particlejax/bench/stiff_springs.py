@@ -1,6 +1,7 @@
 """Stiff springs at frame rate: pj.LinearlyImplicitEuler against RK4.
 
     python -m particlejax.bench.stiff_springs [--sizes 32] [--ks 1e5] [--seconds 2]
+        [--linear-solves direct iterative] [--newton-steps 1 2 3]
 
 The spring cloth (`pj.scenes.cloth(n, n, links="springs", ks=...)`: structural
 and shear springs, two pinned corners) with ks high enough that RK4 needs
@@ -15,6 +16,7 @@ Writes OUT/stiff_springs.json. float64.
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import math
 import os
@@ -66,51 +68,90 @@ def strain(scene, q):
     return float(jnp.max(jnp.abs(length / s.rest - 1)))
 
 
-def case(name, scene, state0, seconds, *, repeats, rk4_dt, log=print):
+def case(
+    name,
+    scene,
+    state0,
+    seconds,
+    *,
+    repeats,
+    rk4_dt,
+    linear_solves=("direct",),
+    newton_steps=(1,),
+    log=print,
+):
+    """One row per linear solve of the step ("direct", "iterative") and number
+    of Newton steps, each against the same RK4 reference, and RK4 at 0.9 of its
+    stability limit (its cost where it is cheapest), measured in this process."""
     import particlejax as pj
 
     dt = 1 / 60
     frames = round(seconds / dt)
     t1 = frames * dt
-    solver = pj.LinearlyImplicitEuler()
-    traj, wall = _timed(
-        lambda: pj.simulate(scene, state0, t1, dt, solver=solver, throw=False),
-        repeats,
-    )
-    ok = bool(traj.status.ok)
     w_max = highest_frequency(scene, state0)
     every = round(dt / rk4_dt)
     rk4_dt = dt / every
     ref, rk4_wall = _timed(
         lambda: pj.simulate(scene, state0, t1, rk4_dt, save_every=every), 1
     )
-    error = np.abs(np.asarray(traj.q) - np.asarray(ref.q)).max(axis=(1, 2))
     fell = np.abs(np.asarray(ref.q) - np.asarray(state0.q)).max(axis=(1, 2))
-    row = {
-        "scene": name,
-        "particles": int(state0.q.shape[0]),
-        "w_max": w_max,
-        "rk4_dt_limit": 2.83 / w_max,
-        "frames": frames,
-        "ok": ok,
-        "ms_per_frame": 1e3 * wall / frames,
-        "max_strain": strain(scene, traj.q),
-        "max_error": float(error.max()),
-        "final_error": float(error[-1]),
-        "max_displacement": float(fell.max()),
-        "reference_dt": rk4_dt,
-        "reference_ms_per_frame": 1e3 * rk4_wall / frames,
-        "reference_max_strain": strain(scene, ref.q),
+    limit_every = math.ceil(dt / (0.9 * 2.83 / w_max))
+    limit, limit_wall = _timed(
+        lambda: pj.simulate(
+            scene, state0, t1, dt / limit_every, save_every=limit_every, throw=False
+        ),
+        repeats,
+    )
+    limit_row = {
+        "rk4_limit_dt": dt / limit_every,
+        "rk4_limit_ok": bool(limit.status.ok),
+        "rk4_limit_ms_per_frame": 1e3 * limit_wall / frames,
     }
     log(
-        f"  {name}: w_max {w_max:.0f} rad/s (RK4 needs dt <= {row['rk4_dt_limit']:.2e})"
-        f"; LinearlyImplicitEuler dt 1/60: {'ok' if ok else 'FAILED'}, "
-        f"{row['ms_per_frame']:.1f} ms/frame, strain {row['max_strain']:.2e}, "
-        f"error vs RK4 dt {rk4_dt:.1e}: max {row['max_error']:.3g} "
-        f"(motion {row['max_displacement']:.3g}); RK4 "
-        f"{row['reference_ms_per_frame']:.1f} ms/frame"
+        f"  {name}: RK4 at dt {dt / limit_every:.2e} (0.9 of its limit): "
+        f"{'ok' if limit_row['rk4_limit_ok'] else 'FAILED'}, "
+        f"{limit_row['rk4_limit_ms_per_frame']:.1f} ms/frame"
     )
-    return row
+    rows = []
+    for linear_solve, steps in itertools.product(linear_solves, newton_steps):
+        solver = pj.LinearlyImplicitEuler(linear_solve=linear_solve, newton_steps=steps)
+        traj, wall = _timed(
+            lambda s=solver: pj.simulate(scene, state0, t1, dt, solver=s, throw=False),
+            repeats,
+        )
+        ok = bool(traj.status.ok)
+        error = np.abs(np.asarray(traj.q) - np.asarray(ref.q)).max(axis=(1, 2))
+        row = {
+            "scene": name,
+            "linear_solve": linear_solve,
+            "newton_steps": steps,
+            "particles": int(state0.q.shape[0]),
+            "w_max": w_max,
+            "rk4_dt_limit": 2.83 / w_max,
+            "frames": frames,
+            "ok": ok,
+            "ms_per_frame": 1e3 * wall / frames,
+            "max_strain": strain(scene, traj.q),
+            "max_error": float(error.max()),
+            "final_error": float(error[-1]),
+            "max_displacement": float(fell.max()),
+            "reference_dt": rk4_dt,
+            "reference_ms_per_frame": 1e3 * rk4_wall / frames,
+            "reference_max_strain": strain(scene, ref.q),
+            **limit_row,
+        }
+        log(
+            f"  {name}: w_max {w_max:.0f} rad/s (RK4 needs dt <= "
+            f"{row['rk4_dt_limit']:.2e}); LinearlyImplicitEuler({linear_solve}, "
+            f"newton_steps={steps}) dt "
+            f"1/60: {'ok' if ok else 'FAILED'}, {row['ms_per_frame']:.1f} ms/frame, "
+            f"strain {row['max_strain']:.2e}, error vs RK4 dt {rk4_dt:.1e}: max "
+            f"{row['max_error']:.3g} (motion {row['max_displacement']:.3g}); RK4 "
+            f"{row['reference_ms_per_frame']:.1f} ms/frame, strain "
+            f"{row['reference_max_strain']:.2e}"
+        )
+        rows.append(row)
+    return rows
 
 
 def main(argv=None) -> int:
@@ -121,6 +162,15 @@ def main(argv=None) -> int:
     p.add_argument("--repeats", type=int, default=1)
     p.add_argument("--rk4-dt", type=float, default=2e-5)
     p.add_argument("--no-jelly", action="store_true")
+    p.add_argument(
+        "--linear-solves",
+        nargs="+",
+        choices=["direct", "iterative"],
+        default=["direct", "iterative"],
+        help="the step's linear solve: the assembled block Cholesky (the default "
+        "where the couplings are known) and CG, each timed in this run",
+    )
+    p.add_argument("--newton-steps", type=int, nargs="+", default=[1])
     p.add_argument("--out", default="bench-results")
     args = p.parse_args(argv)
     jax.config.update("jax_enable_x64", True)
@@ -129,20 +179,27 @@ def main(argv=None) -> int:
     rows = []
     for n in args.sizes:
         scene, s0 = pj.scenes.cloth(n, n, links="springs", ks=args.ks)
-        rows.append(
-            case(
-                f"spring cloth {n}x{n} ks={args.ks:g}",
-                scene,
-                s0,
-                args.seconds,
-                repeats=args.repeats,
-                rk4_dt=args.rk4_dt,
-            )
+        rows += case(
+            f"spring cloth {n}x{n} ks={args.ks:g}",
+            scene,
+            s0,
+            args.seconds,
+            repeats=args.repeats,
+            rk4_dt=args.rk4_dt,
+            linear_solves=args.linear_solves,
+            newton_steps=args.newton_steps,
         )
     if not args.no_jelly:
         scene, s0 = pj.scenes.jelly()
-        rows.append(
-            case("jelly 4x4", scene, s0, 3.0, repeats=args.repeats, rk4_dt=1e-4)
+        rows += case(
+            "jelly 4x4",
+            scene,
+            s0,
+            3.0,
+            repeats=args.repeats,
+            rk4_dt=1e-4,
+            linear_solves=args.linear_solves,
+            newton_steps=args.newton_steps,
         )
     os.makedirs(args.out, exist_ok=True)
     with open(os.path.join(args.out, "stiff_springs.json"), "w") as f:

@@ -167,12 +167,14 @@ def _layout(n, row, col):
     return block, place, size
 
 
-def solve(asm: Assembly, matvec, rhs: Float[Array, "n d"]) -> Float[Array, "n d"]:
-    """u, shape (n, d), with A u = rhs for the symmetric positive definite A
-    that `matvec` applies: assembled by probing, factorised by block Cholesky,
-    refined once. Not finite where A is not positive definite."""
-    n, d = rhs.shape
-    nb, size, dtype = asm.blocks, asm.size, rhs.dtype
+def factorised(asm: Assembly, matvec, dtype):
+    """r -> u, shapes (n, d), with A u = r for the symmetric positive definite A
+    that `matvec` applies (to arrays of `dtype`): assembled by probing and
+    factorised by block Cholesky once, each solve refined once. Not finite
+    where A is not positive definite. (Reusing one factorisation across
+    Newton steps, a chord iteration, diverged on the spring cloths.)"""
+    n, d = asm.probes.shape[1:]
+    nb, size = asm.blocks, asm.size
     columns = jax.vmap(matvec)(asm.probes.astype(dtype))  # (colours d, n, d)
     columns = columns.reshape(asm.colours, d, n, d)
     # The pair (i, j): entry (a, b) of block A[i, j] is column (colour j, b) at
@@ -193,5 +195,13 @@ def solve(asm: Assembly, matvec, rhs: Float[Array, "n d"]) -> Float[Array, "n d"
         x = blocks._solve(Linv, X, padded.reshape(nb, size))
         return x.reshape(-1)[asm.slot].reshape(n, d)
 
-    u = direct(rhs)
-    return u + direct(rhs - matvec(u))  # one step of iterative refinement
+    def solve(r):
+        u = direct(r)
+        return u + direct(r - matvec(u))  # one step of iterative refinement
+
+    return solve
+
+
+def solve(asm: Assembly, matvec, rhs: Float[Array, "n d"]) -> Float[Array, "n d"]:
+    """u, shape (n, d), with A u = rhs (`factorised`)."""
+    return factorised(asm, matvec, rhs.dtype)(rhs)

@@ -28,9 +28,30 @@ class LinearlyImplicitEuler(_base.AbstractProjection):
         v1 = v0 + dv,      q1 = q0 + h v1
 
     the first Newton step of backward Euler's M (v1 - v0) = h f(t1, q1, v1),
-    q1 = q0 + h v1. Nothing is written by hand: K u and D u are Jacobian-vector
-    products of the forces (`jax.linearize`), and the system is solved
-    matrix-free by lineax, one solve a step:
+    q1 = q0 + h v1. `newton_steps=k` takes k - 1 more Newton steps on that
+    equation, each linearised at its iterate (k times the cost a step; closer
+    to backward Euler's solution: a single step's linearisation holds a cloth
+    that turns within the step back, `newton_steps=2` or 3 much less: README,
+    "Stiff springs"). Nothing is written by hand: K u and D u are Jacobian-
+    vector products of the forces (`jax.linearize`), and each step's system is
+    solved one of two ways (`linear_solve`):
+
+    - "direct" (the default where the forces' couplings are known: every force
+      a `Gravity`, `Drag`, `Tether`, `Floor` or `Springs` with concrete
+      indices, and jacobian="potential"): the matrix is assembled from its
+      matrix-free product by coloured probing (one product per colour of a
+      distance-2 colouring of the springs' graph and coordinate, 27 for a 3-D
+      cloth with shear springs) and factorised by block Cholesky over blocks of
+      particles (`pj.BlockTridiagonal`'s factorisation), refined once. Exact,
+      and on the catalog's spring cloths many times faster than CG, whose
+      iterations grow as h w_max (README, "Stiff springs"). `pj.simulate`
+      prepares it on the concrete scene (`prepared`); a step called outside
+      `pj.simulate` solves iteratively.
+    - "iterative": lineax's CG (jacobian="potential", warm-started from the
+      last step's solution) or GMRES ("full"), matrix-free, to rtol and atol.
+      Taken by default where the couplings are unknown (a `Potential`,
+      `NBodyGravity`, a force of your own) or where rtol, atol or max_steps
+      is given.
 
     - jacobian="potential" (the default when every force is a `Drag` or has a
       potential, as in the catalog's cloths and jelly): K = -Hess U of the
@@ -43,14 +64,14 @@ class LinearlyImplicitEuler(_base.AbstractProjection):
       the frame-rate spring cloths did by 20-300%: README, "Stiff springs"),
       left out across a compressed one, where it is negative and would make
       the matrix indefinite (a falling cloth's shear springs: CG then fails).
-      The matrix M + h^2 H - h D is then symmetric positive definite and
-      `lineax.CG` solves it (for u = M^(1/2) dv, so the masses precondition
-      it), warm-started from the last step's solution.
+      The matrix M + h^2 H - h D is then symmetric positive definite, solved
+      for u = M^(1/2) dv (the masses precondition it).
     - jacobian="full" (the default otherwise: a force without a potential that
       may depend on q): K and D are the whole Jacobian of the forces, which is
       not symmetric (a damper's direction turns with q, a non-conservative
-      force); `lineax.GMRES` solves it. It is the exact first Newton step, but
-      it fails where the matrix turns indefinite (compressed springs).
+      force); `lineax.GMRES` solves it (iteratively always). It is the exact
+      first Newton step, but it fails where the matrix turns indefinite
+      (compressed springs).
 
     Constraints: `Pin` blocks (fixed in time) are kept exactly: their particles'
     dv is 0 (the system is solved on the other degrees of freedom, Baraff and
@@ -68,24 +89,29 @@ class LinearlyImplicitEuler(_base.AbstractProjection):
     1 / sqrt(1 + (w dt)^2) a step), so energy is lost; prefer `pj.RK4()` where
     the step resolves the motion, `pj.RATTLE()` where the stiffness is a rod.
 
-    Gradients: the linear solve is differentiated implicitly by lineax (the
-    adjoint solves the transposed system); nothing is unrolled. Scenes with
+    Gradients: the iterative solve is differentiated implicitly by lineax (the
+    adjoint solves the transposed system), the direct one through its block
+    Cholesky; the Newton steps (a fixed number) are differentiated as taken. Scenes with
     constraints other than pins are not differentiable (the fast projection's
     derivative raises a ValueError that says why, as in `pj.FastProjection`).
 
     jacobian: "potential", "full", or None (chosen from the forces, above).
-    rtol, atol: the linear solve's tolerances (lineax's: each residual component
+    linear_solve: "direct", "iterative", or None (chosen as above).
+    newton_steps: Newton steps a step, k >= 1 (1: Baraff and Witkin's step).
+    rtol, atol: the iterative solve's tolerances (lineax's: each residual component
     within atol + rtol |b_i|); None means eps**0.5 of the dtype for rtol and
-    rtol max |b| for atol. max_steps: the linear solver's iteration cap (None:
+    rtol max |b| for atol. max_steps: the iterative solver's iteration cap (None:
     lineax's, 10 times the unknowns).
     tol, max_iters: the projection's max |C| (None: eps**0.75 times
     (1 + max |q|)) and its Newton iterations per step.
-    A linear solve or a projection that does not converge ends the rollout with
-    a solver failure (`pj.simulate` raises, naming the time).
+    A linear solve or a projection that does not converge (or a direct solve
+    that is not finite: a matrix that is not positive definite) ends the
+    rollout with a solver failure (`pj.simulate` raises, naming the time).
     """
 
     jacobian: str | None = eqx.field(static=True, default=None)
     linear_solve: str | None = eqx.field(static=True, default=None)
+    newton_steps: int = eqx.field(static=True, default=1)
     rtol: float | None = eqx.field(static=True, default=None)
     atol: float | None = eqx.field(static=True, default=None)
     max_steps: int | None = eqx.field(static=True, default=None)
@@ -124,6 +150,7 @@ class LinearlyImplicitEuler(_base.AbstractProjection):
         ):
             raise ValueError(f"{name}.max_steps: must be an int >= 1 or None")
         _base.check_options(name, self.tol, self.max_iters)
+        _base._count(name, "newton_steps", self.newton_steps)
 
     def order(self, terms):
         return 1
@@ -172,51 +199,72 @@ class LinearlyImplicitEuler(_base.AbstractProjection):
         scene = _base.scene_of(terms, "LinearlyImplicitEuler")
         h = t1 - t0
         q0, v0 = y0.q, y0.v
-        dtype = q0.dtype
         free = _free(scene, q0)  # (n, 1): 1 where a particle may move
         # Solved for u = M^(1/2) dv: the matrix I + M^-1/2 (h^2 Hess U - h D)
         # M^-1/2 keeps the symmetry, the mass is preconditioned away, and u and the
         # residual share one unit, so one tolerance fits both of lineax's tests.
         root_m = jnp.sqrt(jnp.where(free > 0, scene.mass[:, None], 1.0))
         jacobian = self.jacobian or _default_jacobian(scene, q0)
-        matvec, rhs = _linearised(scene, jacobian, t1, q0, v0, h, free, root_m)
+        matvec, rhs, _ = _linearised(scene, jacobian, t1, q0, v0, h, free, root_m)
+        # Warm-started from the last step's u (dv changes slowly from frame to
+        # frame); the guess carries no derivative, the solution's is implicit.
+        symmetric = jacobian == "potential"
+        guess = jax.lax.stop_gradient(solver_state)
+        u, result = self._linear(matvec, rhs, guess, symmetric)
+        dv = free * u / root_m
+        mass = jnp.where(free > 0, scene.mass[:, None], 0.0)
+        for _ in range(self.newton_steps - 1):
+            # Newton on backward Euler's R(v) = M (v - v0) - h f(t1, q0 + h v, v),
+            # linearised at the iterate.
+            v = v0 + dv
+            matvec, _, f = _linearised(
+                scene, jacobian, t1, q0 + h * v, v, h, free, root_m
+            )
+            residual = free * (h * f - mass * (v - v0)) / root_m
+            du, more = self._linear(
+                matvec, residual, jnp.zeros_like(residual), symmetric
+            )
+            dv = dv + free * du / root_m
+            result = diffrax.RESULTS.where(
+                result == diffrax.RESULTS.successful, more, result
+            )
+        return self._finish(scene, h, q0, v0, y0, dv, u, result)
+
+    def _linear(self, matvec, rhs, guess, symmetric):
+        """(u, result): u, shape (n, d), with A u = rhs for the A that `matvec`
+        applies, by the assembled block Cholesky where this step has an
+        `assembly`, else CG (symmetric A) or GMRES from `guess`; result:
+        diffrax's, a failure where the solve did not converge (or, direct, was
+        not finite: A not positive definite)."""
         if self.assembly is not None:
             u = _assembled.solve(self.assembly, matvec, rhs)
-            # Not finite: the matrix was not positive definite (or the step's
-            # forces were not finite): this step's failure.
-            result = diffrax.RESULTS.where(
-                jnp.all(jnp.isfinite(u)),
-                diffrax.RESULTS.successful,
-                diffrax.RESULTS.nonlinear_divergence,
+            ok = jnp.all(jnp.isfinite(u))
+            return u, diffrax.RESULTS.where(
+                ok, diffrax.RESULTS.successful, diffrax.RESULTS.nonlinear_divergence
             )
-            return self._finish(scene, h, q0, v0, y0, free * u / root_m, u, result)
+        dtype = rhs.dtype
         eps = float(jnp.finfo(dtype).eps)
         rtol = eps**0.5 if self.rtol is None else self.rtol
         # An absolute floor on the scale of the right-hand side: lineax tests each
         # component against atol + rtol |b_i|, and components of b may be 0.
         scale = jax.lax.stop_gradient(jnp.max(jnp.abs(rhs), initial=0.0))
         atol = (rtol + eps) * scale if self.atol is None else self.atol
-        structure = jax.ShapeDtypeStruct(q0.shape, dtype)
-        if jacobian == "potential":
+        structure = jax.ShapeDtypeStruct(rhs.shape, dtype)
+        if symmetric:
             tags = (lx.symmetric_tag, lx.positive_semidefinite_tag)
             solver = lx.CG(rtol=rtol, atol=atol, max_steps=self.max_steps)
         else:
             tags = ()
             solver = lx.GMRES(rtol=rtol, atol=atol, max_steps=self.max_steps)
         operator = lx.FunctionLinearOperator(matvec, structure, tags)
-        # Warm-started from the last step's u (dv changes slowly from frame to
-        # frame); the guess carries no derivative, the solution's is implicit.
-        guess = {"y0": jax.lax.stop_gradient(solver_state)}
-        sol = lx.linear_solve(operator, rhs, solver, options=guess, throw=False)
-        dv = free * sol.value / root_m
+        sol = lx.linear_solve(operator, rhs, solver, options={"y0": guess}, throw=False)
         # A solve that did not converge is this step's failure, not the
         # rollout's step cap (diffrax's max_steps_reached).
-        result = diffrax.RESULTS.where(
+        return sol.value, diffrax.RESULTS.where(
             sol.result == lx.RESULTS.successful,
             diffrax.RESULTS.successful,
             diffrax.RESULTS.nonlinear_max_steps_reached,
         )
-        return self._finish(scene, h, q0, v0, y0, dv, sol.value, result)
 
     def _finish(self, scene, h, q0, v0, y0, dv, u, result):
         """The step from its velocity change dv: q1 = q0 + h (v0 + dv), then
@@ -337,4 +385,4 @@ def _linearised(scene, jacobian, t, q0, v0, h, free, root_m):
         return free * (u - response(h * h * dv, h * dv) / root_m) + (1 - free) * u
 
     rhs = free * (h * (f0 + response(h * v0, jnp.zeros_like(v0)))) / root_m
-    return matvec, rhs
+    return matvec, rhs, f0
