@@ -45,8 +45,9 @@ class LinearlyImplicitEuler(_base.AbstractProjection):
       particles (`pj.BlockTridiagonal`'s factorisation), refined once. Exact,
       and on the catalog's spring cloths many times faster than CG, whose
       iterations grow as h w_max (README, "Stiff springs"). `pj.simulate`
-      prepares it on the concrete scene (`prepared`); a step called outside
-      `pj.simulate` solves iteratively.
+      and `pj.ensemble` prepare it on the concrete scene (`prepared`); where
+      the scene's indices are traced (a scene passed into `jax.jit`, `pj.fit`)
+      or the step is called outside them, it solves iteratively.
     - "iterative": lineax's CG (jacobian="potential", warm-started from the
       last step's solution) or GMRES ("full"), matrix-free, to rtol and atol.
       Taken by default where the couplings are unknown (a `Potential`,
@@ -91,9 +92,10 @@ class LinearlyImplicitEuler(_base.AbstractProjection):
 
     Gradients: the iterative solve is differentiated implicitly by lineax (the
     adjoint solves the transposed system), the direct one through its block
-    Cholesky; the Newton steps (a fixed number) are differentiated as taken. Scenes with
-    constraints other than pins are not differentiable (the fast projection's
-    derivative raises a ValueError that says why, as in `pj.FastProjection`).
+    Cholesky; the Newton steps (a fixed number) are differentiated as taken.
+    Scenes with constraints other than pins are not differentiable (the fast
+    projection's derivative raises a ValueError that says why, as in
+    `pj.FastProjection`).
 
     jacobian: "potential", "full", or None (chosen from the forces, above).
     linear_solve: "direct", "iterative", or None (chosen as above).
