@@ -22,7 +22,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from .distributed import gather
-from .integrate import SimulationError, simulate
+from .integrate import SimulationError, _prepared_solver, simulate
 from .scene import Scene
 from .state import OK, REASONS, State, Status, Trajectory
 
@@ -133,13 +133,11 @@ def ensemble(
     b = _batch_size(states, values)
     d = states.q.shape[-1]
     scene = scene.resolved(d)  # pick Auto's solver once, on the concrete scene
-    # And what the ODE solver builds from the concrete scene (pj.simulate's
-    # `prepared` hook), before the batch is traced.
-    prepared = getattr(simulate_options.get("solver"), "prepared", None)
-    if callable(prepared):
+    if simulate_options.get("solver") is not None:  # and the ODE solver, too
         first = jax.tree_util.tree_map(lambda x: x[0], states)
         member = first if states.q.ndim == 3 else states
-        simulate_options = {**simulate_options, "solver": prepared(scene, member)}
+        solver = _prepared_solver(simulate_options["solver"], scene, member)
+        simulate_options = {**simulate_options, "solver": solver}
     batched_states = states.q.ndim == 3
     if values is not None:
         values = jax.tree_util.tree_map(jnp.asarray, values)

@@ -736,6 +736,15 @@ def _check_rows(scene, state0, n_save, steps) -> None:
     )
 
 
+def _prepared_solver(solver, scene: Scene, state0: State):
+    """`solver` with what it builds from the concrete, resolved scene (a
+    position-level integrator's `prepared`: the linearly implicit step's
+    assembly), as `Scene.resolved` prepares the multiplier solver, before
+    anything is traced; other solvers unchanged."""
+    prepared = getattr(solver, "prepared", None)
+    return prepared(scene, state0) if callable(prepared) else solver
+
+
 def _plan(
     scene,
     state0,
@@ -780,12 +789,7 @@ def _plan(
     )
     solver = RK4() if solver is None else solver
     _check_driven(scene, solver)
-    # A position-level integrator prepares what it builds from the concrete scene
-    # (the linearly implicit step's assembly), as Scene.resolved does for the
-    # multiplier solver, before anything is traced.
-    prepared = getattr(solver, "prepared", None)
-    if callable(prepared):
-        solver = prepared(scene, state0)
+    solver = _prepared_solver(solver, scene, state0)
     if isinstance(solver, diffrax.SemiImplicitEuler):
         once_per((scene, state0), "separable", lambda: _check_separable(scene, state0))
     controller = stepsize_controller

@@ -39,8 +39,9 @@ class Assembly(eqx.Module):
     """Where the entries of A go, for a scene of n particles in d dimensions.
 
     probes: one per colour and coordinate, shape (colours d, n, d).
-    row, column: the (particle, particle) pairs of A's nonzero d x d blocks,
-    shape (P,) each; colour: the colour of each pair's column particle.
+    row: the row particle of each of A's nonzero d x d blocks (pairs of
+    particles, P of them), shape (P,); colour: the colour of each pair's column
+    particle, shape (P,).
     target: for each pair, the flat index of each of its d x d entries into the
     concatenated D (nb, b, b) and E (nb - 1, b, b) blocks, shape (P, d, d);
     entries below the block diagonal point one past the end (dropped).
@@ -167,14 +168,14 @@ def _layout(n, row, col):
     return block, place, size
 
 
-def factorised(asm: Assembly, matvec, dtype):
-    """r -> u, shapes (n, d), with A u = r for the symmetric positive definite A
-    that `matvec` applies (to arrays of `dtype`): assembled by probing and
-    factorised by block Cholesky once, each solve refined once. Not finite
-    where A is not positive definite. (Reusing one factorisation across
-    Newton steps, a chord iteration, diverged on the spring cloths.)"""
-    n, d = asm.probes.shape[1:]
-    nb, size = asm.blocks, asm.size
+def solve(asm: Assembly, matvec, rhs: Float[Array, "n d"]) -> Float[Array, "n d"]:
+    """u, shape (n, d), with A u = rhs for the symmetric positive definite A
+    that `matvec` applies: assembled by probing, factorised by block Cholesky,
+    refined once. Not finite where A is not positive definite. (Reusing one
+    factorisation across Newton steps, a chord iteration, diverged on the
+    spring cloths.)"""
+    n, d = rhs.shape
+    nb, size, dtype = asm.blocks, asm.size, rhs.dtype
     columns = jax.vmap(matvec)(asm.probes.astype(dtype))  # (colours d, n, d)
     columns = columns.reshape(asm.colours, d, n, d)
     # The pair (i, j): entry (a, b) of block A[i, j] is column (colour j, b) at
@@ -195,13 +196,5 @@ def factorised(asm: Assembly, matvec, dtype):
         x = blocks._solve(Linv, X, padded.reshape(nb, size))
         return x.reshape(-1)[asm.slot].reshape(n, d)
 
-    def solve(r):
-        u = direct(r)
-        return u + direct(r - matvec(u))  # one step of iterative refinement
-
-    return solve
-
-
-def solve(asm: Assembly, matvec, rhs: Float[Array, "n d"]) -> Float[Array, "n d"]:
-    """u, shape (n, d), with A u = rhs (`factorised`)."""
-    return factorised(asm, matvec, rhs.dtype)(rhs)
+    u = direct(rhs)
+    return u + direct(rhs - matvec(u))  # one step of iterative refinement

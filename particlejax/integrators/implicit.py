@@ -62,7 +62,7 @@ class LinearlyImplicitEuler(_base.AbstractProjection):
       Jacobian, is taken with its geometric part ks g Hess |l| clamped at
       g >= 0: kept across a stretched spring (the stiffness against turning
       it; without it a taut spring that turns within a step stretches, as
-      the frame-rate spring cloths did by 20-300%: README, "Stiff springs"),
+      the frame-rate spring cloths did: README, "Stiff springs"),
       left out across a compressed one, where it is negative and would make
       the matrix indefinite (a falling cloth's shear springs: CG then fails).
       The matrix M + h^2 H - h D is then symmetric positive definite, solved
@@ -133,8 +133,7 @@ class LinearlyImplicitEuler(_base.AbstractProjection):
                 f"{name}.linear_solve: expected 'direct', 'iterative' or None, got "
                 f"{self.linear_solve!r}"
             )
-        iterative = (self.rtol, self.atol, self.max_steps) != (None, None, None)
-        if self.linear_solve == "direct" and iterative:
+        if self.linear_solve == "direct" and self._iterative_options:
             raise ValueError(
                 f"{name}: rtol, atol and max_steps are the iterative solve's; "
                 "linear_solve='direct' takes none of them"
@@ -154,6 +153,11 @@ class LinearlyImplicitEuler(_base.AbstractProjection):
         _base.check_options(name, self.tol, self.max_iters)
         _base._count(name, "newton_steps", self.newton_steps)
 
+    @property
+    def _iterative_options(self) -> bool:
+        """Whether rtol, atol or max_steps (the iterative solve's) is given."""
+        return (self.rtol, self.atol, self.max_steps) != (None, None, None)
+
     def order(self, terms):
         return 1
 
@@ -172,8 +176,7 @@ class LinearlyImplicitEuler(_base.AbstractProjection):
         used (`_assembled`): from the forces' particle indices, concrete here."""
         if self.assembly is not None or self.linear_solve == "iterative":
             return self
-        iterative = (self.rtol, self.atol, self.max_steps) != (None, None, None)
-        if self.linear_solve is None and iterative:
+        if self.linear_solve is None and self._iterative_options:
             return self  # CG's or GMRES's options given: the iterative solve
         jacobian = self.jacobian or _default_jacobian(scene, state0.q)
         pairs = _assembled.couplings(scene) if jacobian == "potential" else None
@@ -230,7 +233,20 @@ class LinearlyImplicitEuler(_base.AbstractProjection):
             result = diffrax.RESULTS.where(
                 result == diffrax.RESULTS.successful, more, result
             )
-        return self._finish(scene, h, q0, v0, y0, dv, u, result)
+        v1 = v0 + dv
+        q1 = q0 + h * v1
+        if _projected(scene):
+            # The fast projection's end-of-step direction (a direction fixed at
+            # the predictor diverges on taut cloths at frame rates).
+            tol = _base.default_tol(q0) if self.tol is None else self.tol
+            q_proj, error = _no_reverse(scene, q1, tol, self.max_iters)
+            v1 = _base.project_velocity(scene, q_proj, v1 + (q_proj - q1) / h)
+            q1 = q_proj
+            result = diffrax.RESULTS.where(
+                result == diffrax.RESULTS.successful, _base.outcome(error, tol), result
+            )
+        y1 = State(q1, v1)
+        return y1, None, dict(y0=y0, y1=y1), u, result
 
     def _linear(self, matvec, rhs, guess, symmetric):
         """(u, result): u, shape (n, d), with A u = rhs for the A that `matvec`
@@ -267,24 +283,6 @@ class LinearlyImplicitEuler(_base.AbstractProjection):
             diffrax.RESULTS.successful,
             diffrax.RESULTS.nonlinear_max_steps_reached,
         )
-
-    def _finish(self, scene, h, q0, v0, y0, dv, u, result):
-        """The step from its velocity change dv: q1 = q0 + h (v0 + dv), then
-        the projection onto the constraints other than pins."""
-        v1 = v0 + dv
-        q1 = q0 + h * v1
-        if _projected(scene):
-            # The fast projection's end-of-step direction (a direction fixed at
-            # the predictor diverges on taut cloths at frame rates).
-            tol = _base.default_tol(q0) if self.tol is None else self.tol
-            q_proj, error = _no_reverse(scene, q1, tol, self.max_iters)
-            v1 = _base.project_velocity(scene, q_proj, v1 + (q_proj - q1) / h)
-            q1 = q_proj
-            result = diffrax.RESULTS.where(
-                result == diffrax.RESULTS.successful, _base.outcome(error, tol), result
-            )
-        y1 = State(q1, v1)
-        return y1, None, dict(y0=y0, y1=y1), u, result
 
 
 def _free(scene, q):
