@@ -10,6 +10,7 @@ import functools
 import math
 import sys
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -344,6 +345,67 @@ def test_gradients_match_central_differences(linear_solve, newton_steps):
         )
         assert abs(fd) > 1e-3, key
         assert float(grad[key]) == pytest.approx(fd, rel=1e-6), key
+
+
+def _primitives(jaxpr, counts):
+    """counts of every primitive in a jaxpr and its sub-jaxprs (scans, conds...)."""
+    for eqn in jaxpr.eqns:
+        counts[eqn.primitive.name] = counts.get(eqn.primitive.name, 0) + 1
+        for param in eqn.params.values():
+            for sub in param if isinstance(param, (tuple, list)) else (param,):
+                if hasattr(sub, "eqns"):
+                    _primitives(sub, counts)
+                elif hasattr(sub, "jaxpr") and hasattr(sub.jaxpr, "eqns"):
+                    _primitives(sub.jaxpr, counts)
+    return counts
+
+
+def test_the_direct_solve_is_differentiated_implicitly():
+    # The adjoint of A u = b is A^T w = du's cotangent, by the same factorisation
+    # (A symmetric), and dA's part through the matrix-free product: the gradient's
+    # program factorises as often as the forward and its recomputation do (two
+    # inverses a factorisation here), with no triangular solves from
+    # differentiating the block Cholesky itself (10 against 4 before).
+    scene, s0 = pj.scenes.cloth(3, 3, links="springs", ks=1e4)
+
+    def loss(g):
+        scene_g = eqx.tree_at(lambda s: s.forces[0].g, scene, g * scene.forces[0].g)
+        traj = pj.simulate(scene_g, s0, 0.1, 0.05, solver=pj.LinearlyImplicitEuler())
+        return jnp.sum(traj.q)
+
+    forward = _primitives(jax.make_jaxpr(loss)(1.0).jaxpr, {})
+    reverse = _primitives(jax.make_jaxpr(jax.grad(loss))(1.0).jaxpr, {})
+    assert forward["triangular_solve"] == 2
+    assert reverse["triangular_solve"] == 2 * forward["triangular_solve"]
+    assert reverse["cholesky"] == 2 * forward["cholesky"]
+
+
+def test_fit_takes_the_direct_solve_and_recovers_ks(monkeypatch):
+    # pj.fit's scene is traced, so the step cannot find its couplings there: the
+    # fit prepares the solver on the concrete scene first. Truth known: the
+    # rollout at ks = 1e4 with the same step and dt (one spring, w dt = 1).
+    from particlejax.integrators import _assembled
+
+    traced = []
+    solve = _assembled.solve
+    monkeypatch.setattr(_assembled, "solve", lambda *a: traced.append(1) or solve(*a))
+    solver = pj.LinearlyImplicitEuler()
+    truth, s0 = pj.scenes.spring(ks=1e4, kd=2.0, stretch=0.05)
+    observed = pj.simulate(truth, s0, 0.3, 0.01, solver=solver)
+    traced.clear()
+    guess, _ = pj.scenes.spring(ks=1.5e4, kd=2.0, stretch=0.05)
+    result = pj.fit(
+        guess,
+        observed,
+        lambda s: s.forces[0].ks,
+        state0=s0,
+        solver=solver,
+        dt=0.01,
+        steps=30,
+        progress=False,
+    )
+    assert traced, "the fit's rollouts solved iteratively"
+    assert float(result.scene.forces[0].ks[0]) == pytest.approx(1e4, rel=1e-6)
 
 
 def test_gradient_through_a_rod_projection_raises_a_clear_error():

@@ -1,7 +1,7 @@
 """Stiff springs at frame rate: pj.LinearlyImplicitEuler against RK4.
 
     python -m particlejax.bench.stiff_springs [--sizes 32] [--ks 1e5] [--seconds 2]
-        [--linear-solves direct iterative] [--newton-steps 1 2 3]
+        [--linear-solves direct iterative] [--newton-steps 1 2 3] [--gradients]
 
 The spring cloth (`pj.scenes.cloth(n, n, links="springs", ks=...)`: structural
 and shear springs, two pinned corners) with ks high enough that RK4 needs
@@ -9,13 +9,21 @@ dt <= 1e-4 (its largest rest frequency w_max, measured here by power iteration
 on M^-1 Hess U, puts RK4's limit at 2.83 / w_max), and `pj.scenes.jelly`, each
 at dt = 1/60 s with the linearly implicit step: wall time per frame (median of
 repeats after compiling), max spring strain over every frame, and the error
-against RK4 at a step well inside its limit (the reference), at the frame times.
+against RK4 at a step well inside its limit (the reference), at the frame times;
+and MuJoCo's flex cloth of the same points, masses and pins (elastic stretch,
+young 1e7, its discrete integrator at 1/60 s; `bench.large_steps.mujoco_flex`),
+when mujoco imports: ms per frame and max edge strain, in the same run.
+With --gradients, instead: the cloths' value-and-grad of a loss over the
+rollout (a fixed random weighting of every frame's positions) with respect to
+the five parameter classes (ks, kd, rest, mass, g) against the forward rollout
+and against central differences (issue 13's gradient target).
 Writes OUT/stiff_springs.json. float64.
 """
 
 from __future__ import annotations
 
 import argparse
+import functools
 import itertools
 import json
 import math
@@ -154,6 +162,89 @@ def case(
     return rows
 
 
+def _scaled(scene, theta):
+    """The scene with its parameter classes scaled by theta, shape (5,): every
+    spring's ks, kd and rest length, every mass, and g."""
+    import equinox as eqx
+
+    import particlejax as pj
+
+    def force(f):
+        if isinstance(f, pj.Springs):
+            return eqx.tree_at(
+                lambda f: (f.ks, f.kd, f.rest),
+                f,
+                (theta[0] * f.ks, theta[1] * f.kd, theta[2] * f.rest),
+            )
+        if isinstance(f, pj.Gravity):
+            return eqx.tree_at(lambda f: f.g, f, theta[4] * f.g)
+        return f
+
+    scene = eqx.tree_at(lambda s: s.forces, scene, tuple(map(force, scene.forces)))
+    return eqx.tree_at(lambda s: s.mass, scene, theta[3] * scene.mass)
+
+
+def gradient_case(
+    name, scene, state0, seconds, *, repeats, linear_solves, newton_steps, log=print
+):
+    """Value-and-grad of a loss over the rollout at dt = 1/60 s against the
+    forward rollout (medians after compiling, this process), and against
+    central differences along a random direction of the five parameter classes
+    (ks, kd, rest, mass, g, each a scale factor theta = 1) at two steps, whose
+    own disagreement says how far differences resolve this loss."""
+    import particlejax as pj
+
+    dt = 1 / 60
+    frames = round(seconds / dt)
+    weights = np.random.default_rng(0).normal(size=(frames + 1, *state0.q.shape))
+    weights = jnp.asarray(weights / weights.size)
+    direction = jnp.asarray(np.random.default_rng(1).normal(size=5))
+    theta = jnp.ones(5)
+    rows = []
+    for linear_solve, steps in itertools.product(linear_solves, newton_steps):
+        solver = pj.LinearlyImplicitEuler(linear_solve=linear_solve, newton_steps=steps)
+
+        def loss(theta, solver=solver):
+            traj = pj.simulate(
+                _scaled(scene, theta), state0, frames * dt, dt, solver=solver
+            )
+            return jnp.sum(weights * traj.q)
+
+        forward = jax.jit(loss)
+        both = jax.jit(jax.value_and_grad(loss))
+        _, forward_wall = _timed(functools.partial(forward, theta), repeats)
+        (_, grad), grad_wall = _timed(functools.partial(both, theta), repeats)
+        exact = float(grad @ direction)
+        fd = {}
+        for e in (1e-5, 1e-6):
+            up, down = forward(theta + e * direction), forward(theta - e * direction)
+            fd[e] = float(up - down) / (2 * e)
+        row = {
+            "scene": name,
+            "linear_solve": linear_solve,
+            "newton_steps": steps,
+            "frames": frames,
+            "forward_ms": 1e3 * forward_wall,
+            "value_and_grad_ms": 1e3 * grad_wall,
+            "ratio": grad_wall / forward_wall,
+            "directional_derivative": exact,
+            "central_differences": {f"{e:g}": v for e, v in fd.items()},
+            "rel_error_1e-6": abs(exact - fd[1e-6]) / abs(fd[1e-6]),
+            "rel_error_1e-5": abs(exact - fd[1e-5]) / abs(fd[1e-5]),
+            "differences_rel_spread": abs(fd[1e-5] - fd[1e-6]) / abs(fd[1e-6]),
+        }
+        log(
+            f"  {name}: gradient through LinearlyImplicitEuler({linear_solve}, "
+            f"newton_steps={steps}), {frames} frames: forward "
+            f"{row['forward_ms']:.0f} ms, value and grad {row['value_and_grad_ms']:.0f}"
+            f" ms, ratio {row['ratio']:.2f}; vs central differences: "
+            f"{row['rel_error_1e-6']:.1e} (step 1e-6), {row['rel_error_1e-5']:.1e} "
+            f"(1e-5); the differences' own spread {row['differences_rel_spread']:.1e}"
+        )
+        rows.append(row)
+    return rows
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m particlejax.bench.stiff_springs")
     p.add_argument("--sizes", type=int, nargs="+", default=[32])
@@ -163,6 +254,12 @@ def main(argv=None) -> int:
     p.add_argument("--rk4-dt", type=float, default=2e-5)
     p.add_argument("--no-jelly", action="store_true")
     p.add_argument(
+        "--no-mujoco",
+        action="store_true",
+        help="leave out MuJoCo's flex cloth (same points, masses and pins; elastic "
+        "stretch, its discrete integrator at 1/60 s; run when mujoco imports)",
+    )
+    p.add_argument(
         "--linear-solves",
         nargs="+",
         choices=["direct", "iterative"],
@@ -171,6 +268,12 @@ def main(argv=None) -> int:
         "where the couplings are known) and CG, each timed in this run",
     )
     p.add_argument("--newton-steps", type=int, nargs="+", default=[1])
+    p.add_argument(
+        "--gradients",
+        action="store_true",
+        help="instead of the rollouts against RK4: value-and-grad of a loss over "
+        "each cloth's rollout against the forward rollout and central differences",
+    )
     p.add_argument("--out", default="bench-results")
     args = p.parse_args(argv)
     jax.config.update("jax_enable_x64", True)
@@ -179,6 +282,17 @@ def main(argv=None) -> int:
     rows = []
     for n in args.sizes:
         scene, s0 = pj.scenes.cloth(n, n, links="springs", ks=args.ks)
+        if args.gradients:
+            rows += gradient_case(
+                f"spring cloth {n}x{n} ks={args.ks:g}",
+                scene,
+                s0,
+                args.seconds,
+                repeats=args.repeats,
+                linear_solves=args.linear_solves,
+                newton_steps=args.newton_steps,
+            )
+            continue
         rows += case(
             f"spring cloth {n}x{n} ks={args.ks:g}",
             scene,
@@ -189,7 +303,13 @@ def main(argv=None) -> int:
             linear_solves=args.linear_solves,
             newton_steps=args.newton_steps,
         )
-    if not args.no_jelly:
+        if not args.no_mujoco:
+            from .large_steps import mujoco_flex
+
+            flex = mujoco_flex(n, args.seconds)  # None without mujoco
+            if flex is not None:
+                rows.append({"scene": f"spring cloth {n}x{n} ks={args.ks:g}", **flex})
+    if not (args.no_jelly or args.gradients):
         scene, s0 = pj.scenes.jelly()
         rows += case(
             "jelly 4x4",

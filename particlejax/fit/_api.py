@@ -12,6 +12,7 @@ import numpy as np
 import optax
 from jax.flatten_util import ravel_pytree
 
+from ..integrate import _prepared_solver
 from ..scene import Scene
 from ..state import State, Trajectory
 from . import _methods
@@ -357,6 +358,15 @@ def fit(
     if fit_state0:
         u["state0"] = jax.tree.map(jnp.zeros_like, start)
 
+    # A solver that builds something from the concrete scene (the linearly
+    # implicit step's direct solve) is prepared here, before the scene is traced.
+    options = dict(simulate_options)
+    solver = options.get("solver")
+    prepared = _prepared_solver(solver, resolved, State(start[0][0], start[1][0]))
+    if prepared is not solver:
+        del options["solver"]
+    else:
+        prepared = None
     problem = _Problem(
         resolved,
         selection,
@@ -370,7 +380,8 @@ def fit(
         L,
         float(continuity),
         bool(project_states),
-        tuple(sorted(simulate_options.items(), key=lambda kv: kv[0])),
+        tuple(sorted(options.items(), key=lambda kv: kv[0])),
+        prepared,
     )
     if independent:
         if single:

@@ -215,6 +215,10 @@ class _Problem(eqx.Module):
     continuity: float = eqx.field(static=True)
     project_states: bool = eqx.field(static=True)
     sim_options: tuple = eqx.field(static=True)
+    # The solver where preparing it on the concrete scene built arrays (the
+    # linearly implicit step's direct-solve assembly): a leaf, so the rollouts
+    # on the traced scene keep it; else None and the solver is in sim_options.
+    solver: Any = None
 
     def scene(self, u_params) -> Scene:
         values = [tr(u) for tr, u in zip(self.transforms, u_params, strict=True)]
@@ -253,6 +257,7 @@ class _Problem(eqx.Module):
             save_every=self.every,
             throw=False,
             **dict(self.sim_options),
+            **({} if self.solver is None else {"solver": self.solver}),
         )
         return traj.q, traj.v
 

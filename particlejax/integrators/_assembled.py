@@ -196,5 +196,10 @@ def solve(asm: Assembly, matvec, rhs: Float[Array, "n d"]) -> Float[Array, "n d"
         x = blocks._solve(Linv, X, padded.reshape(nb, size))
         return x.reshape(-1)[asm.slot].reshape(n, d)
 
-    u = direct(rhs)
-    return u + direct(rhs - matvec(u))  # one step of iterative refinement
+    def refined(matvec, r):  # one step of iterative refinement
+        u = direct(r)
+        return u + direct(r - matvec(u))
+
+    # Differentiated implicitly: A du = db - dA u, the adjoint by the same
+    # factorisation (A is symmetric), never through the probes or the factor.
+    return jax.lax.custom_linear_solve(matvec, rhs, refined, symmetric=True)

@@ -44,10 +44,10 @@ class LinearlyImplicitEuler(_base.AbstractProjection):
       cloth with shear springs) and factorised by block Cholesky over blocks of
       particles (`pj.BlockTridiagonal`'s factorisation), refined once. Exact,
       and on the catalog's spring cloths many times faster than CG, whose
-      iterations grow as h w_max (README, "Stiff springs"). `pj.simulate`
-      and `pj.ensemble` prepare it on the concrete scene (`prepared`); where
-      the scene's indices are traced (a scene passed into `jax.jit`, `pj.fit`)
-      or the step is called outside them, it solves iteratively.
+      iterations grow as h w_max (README, "Stiff springs"). `pj.simulate`,
+      `pj.ensemble` and `pj.fit` prepare it on the concrete scene
+      (`prepared`); where the scene's indices are traced (a scene passed into
+      `jax.jit`) or the step is called outside them, it solves iteratively.
     - "iterative": lineax's CG (jacobian="potential", warm-started from the
       last step's solution) or GMRES ("full"), matrix-free, to rtol and atol.
       Taken by default where the couplings are unknown (a `Potential`,
@@ -90,9 +90,11 @@ class LinearlyImplicitEuler(_base.AbstractProjection):
     1 / sqrt(1 + (w dt)^2) a step), so energy is lost; prefer `pj.RK4()` where
     the step resolves the motion, `pj.RATTLE()` where the stiffness is a rod.
 
-    Gradients: the iterative solve is differentiated implicitly by lineax (the
-    adjoint solves the transposed system), the direct one through its block
-    Cholesky; the Newton steps (a fixed number) are differentiated as taken.
+    Gradients: both solves are differentiated implicitly (the adjoint solves
+    the transposed system: lineax's for the iterative one; for the direct one
+    `lax.custom_linear_solve` with the same factorisation, so neither the
+    probing nor the block Cholesky is differentiated); the Newton steps (a
+    fixed number) are differentiated as taken.
     Scenes with constraints other than pins are not differentiable (the fast
     projection's derivative raises a ValueError that says why, as in
     `pj.FastProjection`).
