@@ -3,10 +3,13 @@ NumPy's dense solve of the same matrix, its level layout, float32, derivatives
 against central differences, and the refusals. (The solver matrix of tests/test_multipliers.py
 runs it on the singular systems too.)"""
 
+from collections import Counter
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from jaxpr_walk import eqns
 
 import particlejax as pj
 from particlejax.multipliers.blocks import _levels
@@ -88,8 +91,8 @@ def test_float32_stays_float32():
 
 
 def test_derivative_matches_central_differences():
-    # The solve differentiated through its factorisation (as RATTLE's implicit
-    # derivative needs), along one direction of q.
+    # The solve's derivative in J (as RATTLE's implicit derivative needs),
+    # along one direction of q.
     scene, state0 = pj.scenes.cloth(4, 4, multipliers=pj.BlockTridiagonal())
     scene = scene.resolved(3)
     q = _perturbed(state0)
@@ -105,6 +108,32 @@ def test_derivative_matches_central_differences():
     fd = (f(q + h * u) - f(q - h * u)) / (2 * h)
     _, tangent = jax.jit(lambda q, u: jax.jvp(lam, (q,), (u,)))(q, u)
     np.testing.assert_allclose(tangent, fd, rtol=0, atol=1e-6 * np.max(np.abs(fd)))
+
+
+def test_gradient_reuses_the_factorisation():
+    # The solve is differentiated implicitly (lax.custom_linear_solve: the
+    # adjoint by the same block Cholesky, dA through the matrix-free J W J^T):
+    # the gradient's program holds the factorisations of the forward pass and
+    # its checkpointed recomputation, and none of the triangular solves that
+    # differentiating the factorisation adds (48 against 24 before).
+    import equinox as eqx
+
+    scene, s0 = pj.scenes.cloth(4, 4, multipliers=pj.BlockTridiagonal())
+
+    def loss(g):
+        scene_g = eqx.tree_at(lambda s: s.forces[0].g, scene, g * scene.forces[0].g)
+        return jnp.sum(pj.simulate(scene_g, s0, 0.02, 1e-3, save_every=10).q)
+
+    forward = Counter(e.primitive.name for e in eqns(jax.make_jaxpr(loss)(1.0).jaxpr))
+    reverse = Counter(
+        e.primitive.name for e in eqns(jax.make_jaxpr(jax.grad(loss))(1.0).jaxpr)
+    )
+    assert forward["triangular_solve"] == forward["cholesky"] > 0
+    assert reverse["triangular_solve"] == reverse["cholesky"]
+    # And the gradient itself against central differences in g.
+    f = jax.jit(loss)
+    fd = (float(f(1.0 + 1e-6)) - float(f(1.0 - 1e-6))) / 2e-6
+    assert float(jax.jit(jax.grad(loss))(1.0)) == pytest.approx(fd, rel=1e-6)
 
 
 def test_refuses_a_scene_without_a_pattern():

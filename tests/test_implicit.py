@@ -9,12 +9,14 @@ ensemble, float32, the CLI) working unchanged. float64 unless said.
 import functools
 import math
 import sys
+from collections import Counter
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from jaxpr_walk import eqns
 
 import particlejax as pj
 from particlejax.state import OK, SOLVER_FAILED
@@ -347,17 +349,9 @@ def test_gradients_match_central_differences(linear_solve, newton_steps):
         assert float(grad[key]) == pytest.approx(fd, rel=1e-6), key
 
 
-def _primitives(jaxpr, counts):
-    """counts of every primitive in a jaxpr and its sub-jaxprs (scans, conds...)."""
-    for eqn in jaxpr.eqns:
-        counts[eqn.primitive.name] = counts.get(eqn.primitive.name, 0) + 1
-        for param in eqn.params.values():
-            for sub in param if isinstance(param, (tuple, list)) else (param,):
-                if hasattr(sub, "eqns"):
-                    _primitives(sub, counts)
-                elif hasattr(sub, "jaxpr") and hasattr(sub.jaxpr, "eqns"):
-                    _primitives(sub.jaxpr, counts)
-    return counts
+def _primitives(jaxpr):
+    """How often each primitive occurs in a jaxpr, its sub-jaxprs included."""
+    return Counter(eqn.primitive.name for eqn in eqns(jaxpr))
 
 
 def test_the_direct_solve_is_differentiated_implicitly():
@@ -373,8 +367,8 @@ def test_the_direct_solve_is_differentiated_implicitly():
         traj = pj.simulate(scene_g, s0, 0.1, 0.05, solver=pj.LinearlyImplicitEuler())
         return jnp.sum(traj.q)
 
-    forward = _primitives(jax.make_jaxpr(loss)(1.0).jaxpr, {})
-    reverse = _primitives(jax.make_jaxpr(jax.grad(loss))(1.0).jaxpr, {})
+    forward = _primitives(jax.make_jaxpr(loss)(1.0).jaxpr)
+    reverse = _primitives(jax.make_jaxpr(jax.grad(loss))(1.0).jaxpr)
     assert forward["triangular_solve"] == 2
     assert reverse["triangular_solve"] == 2 * forward["triangular_solve"]
     assert reverse["cholesky"] == 2 * forward["cholesky"]

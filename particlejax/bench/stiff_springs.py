@@ -190,8 +190,8 @@ def gradient_case(
     """Value-and-grad of a loss over the rollout at dt = 1/60 s against the
     forward rollout (medians after compiling, this process), and against
     central differences along a random direction of the five parameter classes
-    (ks, kd, rest, mass, g, each a scale factor theta = 1) at two steps, whose
-    own disagreement says how far differences resolve this loss."""
+    (ks, kd, rest, mass, g: scale factors theta) at two steps, whose own
+    disagreement says how far differences resolve this loss."""
     import particlejax as pj
 
     dt = 1 / 60
@@ -199,7 +199,10 @@ def gradient_case(
     weights = np.random.default_rng(0).normal(size=(frames + 1, *state0.q.shape))
     weights = jnp.asarray(weights / weights.size)
     direction = jnp.asarray(np.random.default_rng(1).normal(size=5))
-    theta = jnp.ones(5)
+    # Rest lengths 1% short, so the cloth starts stretched: at theta = 1 every
+    # spring starts at g = 0, on the kink of the geometric part's clamp, where
+    # the loss has no derivative in the rest lengths.
+    theta = jnp.asarray([1.0, 1.0, 0.99, 1.0, 1.0])
     rows = []
     for linear_solve, steps in itertools.product(linear_solves, newton_steps):
         solver = pj.LinearlyImplicitEuler(linear_solve=linear_solve, newton_steps=steps)

@@ -120,11 +120,17 @@ class BlockTridiagonal(MultiplierSolver):
             padded = jnp.zeros(nb * size, dtype).at[layout.slot].set(r)
             return _solve(L, X, padded.reshape(nb, size)).reshape(-1)[layout.slot]
 
-        def solve(b):
-            y = refined(solve_scaled, s * b, lambda y: eps * y)
-            return s * y
+        def regularised(_, b):
+            return s * refined(solve_scaled, s * b, lambda y: eps * y)
 
-        return solve
+        def product(lam):  # J W J^T lam, matrix-free: what is differentiated
+            return jac.mv(w[:, None] * jac.rmv(lam))
+
+        # Differentiated implicitly: dlam = A^-1 (db - dA lam), the adjoint by the
+        # same factorisation (A symmetric), never through the block Cholesky.
+        return lambda b: jax.lax.custom_linear_solve(
+            product, b, regularised, symmetric=True
+        )
 
 
 def _factor(D, E):
