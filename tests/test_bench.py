@@ -279,3 +279,32 @@ def test_call_overhead_bench_times_each_column(tmp_path):
         row = result[case]
         for column in ("same_objects_ms", "new_state_ms", "rollout_only_ms"):
             assert 0 < row[column] < 60e3
+
+
+def test_stiff_springs_gradients_agree_with_central_differences(tmp_path):
+    # The bench's gradient case on a 3x3 spring cloth over 0.1 s through the
+    # direct solve (CG's stopping rule at its default rtol puts a 1e-8 jitter in
+    # the loss that central differences at 1e-6 do not resolve): its directional
+    # derivative against central differences (a short rollout: they agree).
+    from particlejax.bench import stiff_springs
+
+    argv = [
+        "--sizes",
+        "3",
+        "--seconds",
+        "0.1",
+        "--gradients",
+        "--linear-solves",
+        "direct",
+        "--newton-steps",
+        "1",
+        "2",
+        "--out",
+        str(tmp_path),
+    ]
+    assert stiff_springs.main(argv) == 0
+    rows = json.loads((tmp_path / "stiff_springs.json").read_text())["rows"]
+    assert [r["newton_steps"] for r in rows] == [1, 2]
+    for row in rows:
+        assert row["forward_ms"] > 0 and row["value_and_grad_ms"] > 0
+        assert row["rel_error_1e-6"] < 1e-6, row
