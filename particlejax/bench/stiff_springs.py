@@ -283,47 +283,27 @@ def main(argv=None) -> int:
     import particlejax as pj
 
     rows = []
+    common = dict(
+        repeats=args.repeats,
+        linear_solves=args.linear_solves,
+        newton_steps=args.newton_steps,
+    )
     for n in args.sizes:
         scene, s0 = pj.scenes.cloth(n, n, links="springs", ks=args.ks)
+        name = f"spring cloth {n}x{n} ks={args.ks:g}"
         if args.gradients:
-            rows += gradient_case(
-                f"spring cloth {n}x{n} ks={args.ks:g}",
-                scene,
-                s0,
-                args.seconds,
-                repeats=args.repeats,
-                linear_solves=args.linear_solves,
-                newton_steps=args.newton_steps,
-            )
+            rows += gradient_case(name, scene, s0, args.seconds, **common)
             continue
-        rows += case(
-            f"spring cloth {n}x{n} ks={args.ks:g}",
-            scene,
-            s0,
-            args.seconds,
-            repeats=args.repeats,
-            rk4_dt=args.rk4_dt,
-            linear_solves=args.linear_solves,
-            newton_steps=args.newton_steps,
-        )
+        rows += case(name, scene, s0, args.seconds, rk4_dt=args.rk4_dt, **common)
         if not args.no_mujoco:
             from .large_steps import mujoco_flex
 
             flex = mujoco_flex(n, args.seconds)  # None without mujoco
             if flex is not None:
-                rows.append({"scene": f"spring cloth {n}x{n} ks={args.ks:g}", **flex})
+                rows.append({"scene": name, **flex})
     if not (args.no_jelly or args.gradients):
         scene, s0 = pj.scenes.jelly()
-        rows += case(
-            "jelly 4x4",
-            scene,
-            s0,
-            3.0,
-            repeats=args.repeats,
-            rk4_dt=1e-4,
-            linear_solves=args.linear_solves,
-            newton_steps=args.newton_steps,
-        )
+        rows += case("jelly 4x4", scene, s0, 3.0, rk4_dt=1e-4, **common)
     os.makedirs(args.out, exist_ok=True)
     with open(os.path.join(args.out, "stiff_springs.json"), "w") as f:
         json.dump({"load": os.getloadavg(), "rows": rows}, f, indent=1)
