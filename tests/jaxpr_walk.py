@@ -1,6 +1,8 @@
 """Walking a jaxpr's equations, sub-jaxprs (scan, cond, while, pjit, remat) included:
 for the tests that check a program's shape by deterministic proxies."""
 
+from collections import Counter
+
 import jax.extend
 
 
@@ -20,3 +22,8 @@ def eqns(jaxpr):
         yield eqn
         for sub in subjaxprs(eqn.params):
             yield from eqns(sub)
+
+
+def primitives(jaxpr) -> Counter:
+    """How often each primitive occurs in `jaxpr`, its sub-jaxprs included."""
+    return Counter(eqn.primitive.name for eqn in eqns(jaxpr))

@@ -3,13 +3,11 @@ NumPy's dense solve of the same matrix, its level layout, float32, derivatives
 against central differences, and the refusals. (The solver matrix of tests/test_multipliers.py
 runs it on the singular systems too.)"""
 
-from collections import Counter
-
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from jaxpr_walk import eqns
+from jaxpr_walk import primitives
 
 import particlejax as pj
 from particlejax.multipliers.blocks import _levels
@@ -124,10 +122,8 @@ def test_gradient_reuses_the_factorisation():
         scene_g = eqx.tree_at(lambda s: s.forces[0].g, scene, g * scene.forces[0].g)
         return jnp.sum(pj.simulate(scene_g, s0, 0.02, 1e-3, save_every=10).q)
 
-    forward = Counter(e.primitive.name for e in eqns(jax.make_jaxpr(loss)(1.0).jaxpr))
-    reverse = Counter(
-        e.primitive.name for e in eqns(jax.make_jaxpr(jax.grad(loss))(1.0).jaxpr)
-    )
+    forward = primitives(jax.make_jaxpr(loss)(1.0).jaxpr)
+    reverse = primitives(jax.make_jaxpr(jax.grad(loss))(1.0).jaxpr)
     assert forward["triangular_solve"] == forward["cholesky"] > 0
     assert reverse["triangular_solve"] == reverse["cholesky"]
     # And the gradient itself against central differences in g.

@@ -9,14 +9,13 @@ ensemble, float32, the CLI) working unchanged. float64 unless said.
 import functools
 import math
 import sys
-from collections import Counter
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from jaxpr_walk import eqns
+from jaxpr_walk import primitives
 
 import particlejax as pj
 from particlejax.state import OK, SOLVER_FAILED
@@ -349,11 +348,6 @@ def test_gradients_match_central_differences(linear_solve, newton_steps):
         assert float(grad[key]) == pytest.approx(fd, rel=1e-6), key
 
 
-def _primitives(jaxpr):
-    """How often each primitive occurs in a jaxpr, its sub-jaxprs included."""
-    return Counter(eqn.primitive.name for eqn in eqns(jaxpr))
-
-
 def test_the_direct_solve_is_differentiated_implicitly():
     # The adjoint of A u = b is A^T w = du's cotangent, by the same factorisation
     # (A symmetric), and dA's part through the matrix-free product: the gradient's
@@ -367,8 +361,8 @@ def test_the_direct_solve_is_differentiated_implicitly():
         traj = pj.simulate(scene_g, s0, 0.1, 0.05, solver=pj.LinearlyImplicitEuler())
         return jnp.sum(traj.q)
 
-    forward = _primitives(jax.make_jaxpr(loss)(1.0).jaxpr)
-    reverse = _primitives(jax.make_jaxpr(jax.grad(loss))(1.0).jaxpr)
+    forward = primitives(jax.make_jaxpr(loss)(1.0).jaxpr)
+    reverse = primitives(jax.make_jaxpr(jax.grad(loss))(1.0).jaxpr)
     assert forward["triangular_solve"] == 2
     assert reverse["triangular_solve"] == 2 * forward["triangular_solve"]
     assert reverse["cholesky"] == 2 * forward["cholesky"]
