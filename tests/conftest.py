@@ -84,6 +84,13 @@ SLOW = (
     "test_fit_scale.py::test_every_spring_constant_of_a_cloth_from_noisy_positions",
     "test_fit_scale.py::test_callback_sees_every_iteration_in_order",
     "test_fit_scale.py::test_the_plain_fit_reaches_the_same_answer",
+    # Over ~12 s of wall time each (`pytest -q --durations=50`, quiet machine,
+    # 2026-12-24: the README's command took 8:40 with them).
+    "test_implicit.py::test_newton_steps_converge_to_backward_euler",
+    "test_multipliers.py::test_cg_reports_a_capped_solve_as_not_converged[sparse]",
+    "test_properties.py::test_energy_and_constraints_over_a_rollout",
+    "test_implicit.py::test_spring_cloth_at_frame_rate_stretches_no_more_than_rk4_a",
+    "test_large_steps.py::test_cloth_substeps_hold_the_strain_at_every_frame",
 )
 
 
