@@ -91,6 +91,7 @@ SLOW = (
     "test_properties.py::test_energy_and_constraints_over_a_rollout",
     "test_implicit.py::test_spring_cloth_at_frame_rate_stretches_no_more_than_rk4_a",
     "test_large_steps.py::test_cloth_substeps_hold_the_strain_at_every_frame",
+    "test_bench.py::test_stiff_springs_sensitivity_is_the_motions_derivative",
 )
 
 

@@ -308,3 +308,45 @@ def test_stiff_springs_gradients_agree_with_central_differences(tmp_path):
     for row in rows:
         assert row["forward_ms"] > 0 and row["value_and_grad_ms"] > 0
         assert row["rel_error_1e-6"] < 1e-6, row
+
+
+def test_stiff_springs_sensitivity_is_the_motions_derivative(tmp_path):
+    # The bench's --sensitivity rows (forward-mode tangents of the motion along
+    # the gradient cases' parameter direction, max over particles, frame by
+    # frame) against central differences of the same rollouts, on a 3x3 spring
+    # cloth over 0.1 s, for RK4 at the fine step and the linearly implicit step.
+    import particlejax as pj
+    from particlejax.bench import stiff_springs
+
+    argv = ["--sizes", "3", "--seconds", "0.1", "--rk4-dt", "5e-5", "--sensitivity"]
+    assert stiff_springs.main([*argv, "--out", str(tmp_path)]) == 0
+    rows = json.loads((tmp_path / "stiff_springs.json").read_text())["rows"]
+    assert [r["method"] for r in rows] == [
+        "RK4 dt 5.0e-05",
+        "LinearlyImplicitEuler(newton_steps=1) dt 1/60",
+    ]
+    scene, state0 = pj.scenes.cloth(3, 3, links="springs", ks=1e5)
+    theta, direction = stiff_springs._parameters()
+    runs = [
+        dict(dt0=1 / 60 / 333, save_every=333),
+        dict(dt0=1 / 60, solver=pj.LinearlyImplicitEuler(linear_solve="direct")),
+    ]
+    h = 1e-6
+    for row, options in zip(rows, runs, strict=True):
+        dt0 = options.pop("dt0")
+        q = [
+            pj.simulate(
+                stiff_springs._scaled(scene, theta + s * h * direction),
+                state0,
+                6 / 60,
+                dt0,
+                **options,
+            ).q
+            for s in (1, -1)
+        ]
+        fd = np.abs((np.asarray(q[0]) - np.asarray(q[1])) / (2 * h)).max(axis=(1, 2))
+        assert row["frames"] == 6
+        np.testing.assert_allclose(
+            row["max_tangent_per_frame"], fd, rtol=1e-6, atol=1e-9
+        )
+        assert row["growth_per_frame"] > 0

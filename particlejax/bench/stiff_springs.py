@@ -16,7 +16,9 @@ when mujoco imports: ms per frame and max edge strain, in the same run.
 With --gradients, instead: the cloths' value-and-grad of a loss over the
 rollout (a fixed random weighting of every frame's positions) with respect to
 the five parameter classes (ks, kd, rest, mass, g) against the forward rollout
-and against central differences (issue 13's gradient target).
+and against central differences (issue 13's gradient target). With
+--sensitivity: how fast the motion's derivative along those parameters grows,
+frame by frame, resolved (RK4 at --rk4-dt) and through the step.
 Writes OUT/stiff_springs.json. float64.
 """
 
@@ -184,6 +186,68 @@ def _scaled(scene, theta):
     return eqx.tree_at(lambda s: s.mass, scene, theta[3] * scene.mass)
 
 
+def _parameters():
+    """(theta, direction), shape (5,) each: the scale factors of ks, kd, rest,
+    mass and g where the gradient cases are taken, and a fixed random direction
+    in them. Rest lengths 1% short, so the cloth starts stretched: at theta = 1
+    every spring starts at g = 0, on the kink of the geometric part's clamp,
+    where the loss has no derivative in the rest lengths."""
+    direction = jnp.asarray(np.random.default_rng(1).normal(size=5))
+    return jnp.asarray([1.0, 1.0, 0.99, 1.0, 1.0]), direction
+
+
+def sensitivity_case(name, scene, state0, seconds, *, rk4_dt, newton_steps, log=print):
+    """How fast the motion's derivative grows: the tangent dq/dtheta along the
+    gradient cases' direction (`jax.jvp` through the rollout, with
+    diffrax.ForwardMode(): exact for the discrete map), max over the particles
+    at each frame (1/60 s), for RK4 at rk4_dt (the physics, resolved) and for
+    pj.LinearlyImplicitEuler at 1/60 s. Where the resolved motion's tangent
+    grows by orders of magnitude a frame, a loss over it has no derivative that
+    central differences can check."""
+    import diffrax
+
+    import particlejax as pj
+
+    dt = 1 / 60
+    frames = round(seconds / dt)
+    every = round(dt / rk4_dt)
+    theta, direction = _parameters()
+    runs = {f"RK4 dt {dt / every:.1e}": dict(dt0=dt / every, save_every=every)}
+    for k in newton_steps:
+        solver = pj.LinearlyImplicitEuler(linear_solve="direct", newton_steps=k)
+        runs[f"LinearlyImplicitEuler(newton_steps={k}) dt 1/60"] = dict(
+            dt0=dt, solver=solver
+        )
+    rows = []
+    for label, options in runs.items():
+        dt0 = options.pop("dt0")
+
+        def motion(theta, dt0=dt0, options=options):
+            scaled = _scaled(scene, theta)
+            forward = diffrax.ForwardMode()  # the checkpointed adjoint: reverse only
+            return pj.simulate(
+                scaled, state0, frames * dt, dt0, adjoint=forward, **options
+            ).q
+
+        _, tangent = jax.jit(lambda t, f=motion: jax.jvp(f, (t,), (direction,)))(theta)
+        size = np.abs(np.asarray(tangent)).reshape(frames + 1, -1).max(axis=1)
+        growth = float((size[-1] / size[1]) ** (1 / max(frames - 1, 1)))
+        row = {
+            "scene": name,
+            "method": label,
+            "frames": frames,
+            "max_tangent_per_frame": size.tolist(),
+            "growth_per_frame": growth,
+        }
+        log(
+            f"  {name}: {label}: max |dq/dtheta . d| at frames 1, {frames // 2}, "
+            f"{frames}: {size[1]:.1e}, {size[frames // 2]:.1e}, {size[-1]:.1e} "
+            f"(x{growth:.3g} a frame)"
+        )
+        rows.append(row)
+    return rows
+
+
 def gradient_case(
     name, scene, state0, seconds, *, repeats, linear_solves, newton_steps, log=print
 ):
@@ -198,11 +262,7 @@ def gradient_case(
     frames = round(seconds / dt)
     weights = np.random.default_rng(0).normal(size=(frames + 1, *state0.q.shape))
     weights = jnp.asarray(weights / weights.size)
-    direction = jnp.asarray(np.random.default_rng(1).normal(size=5))
-    # Rest lengths 1% short, so the cloth starts stretched: at theta = 1 every
-    # spring starts at g = 0, on the kink of the geometric part's clamp, where
-    # the loss has no derivative in the rest lengths.
-    theta = jnp.asarray([1.0, 1.0, 0.99, 1.0, 1.0])
+    theta, direction = _parameters()
     rows = []
     for linear_solve, steps in itertools.product(linear_solves, newton_steps):
         solver = pj.LinearlyImplicitEuler(linear_solve=linear_solve, newton_steps=steps)
@@ -277,6 +337,13 @@ def main(argv=None) -> int:
         help="instead of the rollouts against RK4: value-and-grad of a loss over "
         "each cloth's rollout against the forward rollout and central differences",
     )
+    p.add_argument(
+        "--sensitivity",
+        action="store_true",
+        help="instead: the growth of the motion's derivative along the gradient "
+        "cases' parameter direction, frame by frame, for RK4 at --rk4-dt and the "
+        "linearly implicit step (forward-mode tangents)",
+    )
     p.add_argument("--out", default="bench-results")
     args = p.parse_args(argv)
     jax.config.update("jax_enable_x64", True)
@@ -294,6 +361,16 @@ def main(argv=None) -> int:
         if args.gradients:
             rows += gradient_case(name, scene, s0, args.seconds, **common)
             continue
+        if args.sensitivity:
+            rows += sensitivity_case(
+                name,
+                scene,
+                s0,
+                args.seconds,
+                rk4_dt=args.rk4_dt,
+                newton_steps=args.newton_steps,
+            )
+            continue
         rows += case(name, scene, s0, args.seconds, rk4_dt=args.rk4_dt, **common)
         if not args.no_mujoco:
             from .large_steps import mujoco_flex
@@ -301,7 +378,7 @@ def main(argv=None) -> int:
             flex = mujoco_flex(n, args.seconds)  # None without mujoco
             if flex is not None:
                 rows.append({"scene": name, **flex})
-    if not (args.no_jelly or args.gradients):
+    if not (args.no_jelly or args.gradients or args.sensitivity):
         scene, s0 = pj.scenes.jelly()
         rows += case("jelly 4x4", scene, s0, 3.0, rk4_dt=1e-4, **common)
     os.makedirs(args.out, exist_ok=True)
