@@ -865,7 +865,9 @@ def simulate(
     segments in blocks of ~sqrt(save_every) steps), so memory grows with the saved
     rows, not the steps; anything else, or an adjoint given here, goes through
     diffrax.diffeqsolve (default diffrax.RecursiveCheckpointAdjoint). Both give
-    the same rows bit for bit.
+    the same rows bit for bit. Forward mode (`jax.jvp`, `jax.jacfwd`) through
+    the latter needs adjoint=diffrax.ForwardMode() (the default is reverse
+    only: a TypeError says so).
     manifold_tol: the |C| and |J v| above which state0 is refused; default
     MANIFOLD_RTOL (1e-3) of the positions' extent and of the speed scale, so the
     last state of a run (`trajectory.state(-1)`) is a legal start while a state
@@ -898,19 +900,31 @@ def simulate(
         manifold_tol=manifold_tol,
     )
     meter = diffrax.TqdmProgressMeter() if progress else diffrax.NoProgressMeter()
-    traj = _rollout(
-        plan.scene,
-        plan.state0,
-        *plan.times,
-        plan.solver,
-        plan.controller,
-        plan.save_every,
-        plan.n_save,
-        plan.max_steps,
-        adjoint,
-        meter,
-        diffrax_options,
-    )
+    try:
+        traj = _rollout(
+            plan.scene,
+            plan.state0,
+            *plan.times,
+            plan.solver,
+            plan.controller,
+            plan.save_every,
+            plan.n_save,
+            plan.max_steps,
+            adjoint,
+            meter,
+            diffrax_options,
+        )
+    except TypeError as err:
+        if adjoint is not None or "forward-mode autodiff" not in str(err):
+            raise
+        raise TypeError(
+            "pj.simulate: forward mode (jax.jvp, jax.jacfwd) through a rollout of "
+            f"{type(plan.solver).__name__} needs adjoint=diffrax.ForwardMode(): "
+            "the default adjoint, diffrax.RecursiveCheckpointAdjoint(), is "
+            "reverse mode only (pj.fit(jacobian='forward') passes it itself). "
+            "Fixed steps of pj.RK4 and the explicit Runge-Kutta methods take "
+            "either mode."
+        ) from err
     if save_multipliers:
         traj = eqx.tree_at(
             lambda tr: tr.multipliers,

@@ -6,8 +6,10 @@ The reference is the finite difference of the forward rollout: it shares no code
 with reverse mode (no adjoint, no implicit differentiation of the solves).
 """
 
+import functools
 import warnings
 
+import diffrax
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -304,3 +306,25 @@ def test_zero_length_save_intervals_are_finite():
     # An empty interval is refused, not integrated.
     with pytest.raises(ValueError, match="t1"):
         pj.simulate(scene, state0, 0.0, 0.01)
+
+
+def test_forward_mode_through_diffrax_loop_names_the_adjoint():
+    # jax.jvp through a rollout that goes through diffrax's loop (RATTLE here)
+    # with the default, reverse-only adjoint: a TypeError that names
+    # adjoint=diffrax.ForwardMode(); with it, the tangent is central differences'.
+    scene, state0 = pj.scenes.chain(3)
+
+    def tip(g, **options):
+        moved = eqx.tree_at(lambda s: s.forces[0].g, scene, g * scene.forces[0].g)
+        return pj.simulate(moved, state0, 0.1, 1e-2, solver=pj.RATTLE(), **options).q[
+            -1, -1, 1
+        ]
+
+    with pytest.raises(TypeError, match=r"adjoint=diffrax\.ForwardMode\(\)"):
+        jax.jvp(tip, (1.0,), (1.0,))
+    forward = functools.partial(tip, adjoint=diffrax.ForwardMode())
+    _, tangent = jax.jit(lambda g: jax.jvp(forward, (g,), (1.0,)))(1.0)
+    h = 1e-6
+    fd = (forward(1.0 + h) - forward(1.0 - h)) / (2 * h)
+    np.testing.assert_allclose(tangent, fd, rtol=1e-7)
+    assert abs(float(tangent)) > 1e-3  # the tip falls: not a vacuous zero
