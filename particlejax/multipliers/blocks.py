@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 from typing import ClassVar
 
 import equinox as eqx
@@ -123,9 +124,8 @@ class BlockTridiagonal(MultiplierSolver):
         def regularised(_, b):
             return s * refined(solve_scaled, s * b, lambda y: eps * y)
 
-        def product(lam):  # J W J^T lam, matrix-free: what is differentiated
-            return jac.mv(w[:, None] * jac.rmv(lam))
-
+        # The matrix-free J W J^T is what is differentiated.
+        product = functools.partial(jac.wjt, w)
         # Differentiated implicitly: dlam = A^-1 (db - dA lam), the adjoint by the
         # same factorisation (A symmetric), never through the block Cholesky.
         return lambda b: jax.lax.custom_linear_solve(

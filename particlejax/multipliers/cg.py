@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import ClassVar
 
 import equinox as eqx
@@ -94,7 +95,7 @@ class CG(MultiplierSolver):
         if self.pattern is None:
             # Matrix-free: J (W (J^T x)), a scatter and a gather per iteration.
             D = diagonal_scale(jac, w)
-            product = lambda x: jac.mv(w[:, None] * jac.rmv(x))
+            product = functools.partial(jac.wjt, w)
             # It shapes the iterations, not the answer: no gradient through it.
             preconditioner = lx.DiagonalLinearOperator(
                 jax.lax.stop_gradient(1 / ((1 + eps) * D))

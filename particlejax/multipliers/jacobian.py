@@ -66,6 +66,11 @@ class Jacobian(eqx.Module):
             out = out.at[r.index].add(r.G * part[:, None, None])
         return out
 
+    def wjt(self, w: Float[Array, " n"], lam: Float[Array, " m"]) -> Float[Array, " m"]:
+        """J W J^T lam, shape (m,), matrix-free: a scatter-add and a gather, with
+        W = diag(w) the inverse masses, shape (n,)."""
+        return self.mv(w[:, None] * self.rmv(lam))
+
     def dense(self) -> Float[Array, "m n d"]:
         """The full Jacobian, shape (m, n, d), for small systems."""
         blocks = []
