@@ -350,3 +350,22 @@ def test_stiff_springs_sensitivity_is_the_motions_derivative(tmp_path):
             row["max_tangent_per_frame"], fd, rtol=1e-6, atol=1e-9
         )
         assert row["growth_per_frame"] > 0
+
+
+def test_large_steps_bench_runs_in_float32(tmp_path):
+    # In a fresh process (it turns x64 off): the small rod cloth through the
+    # bench's FastProjection case in float32 holds the strain tolerance.
+    import subprocess
+
+    argv = ["--sizes", "4", "--seconds", "0.2", "--substeps", "2", "--no-rk4"]
+    argv += ["--no-mujoco", "--float32", "--out", str(tmp_path)]
+    subprocess.run(
+        [sys.executable, "-m", "particlejax.bench.large_steps", *argv],
+        check=True,
+        capture_output=True,
+    )
+    result = json.loads((tmp_path / "large_steps.json").read_text())
+    assert result["dtype"] == "float32"
+    (row,) = result["rows"]
+    assert row["completed"] and row["max_strain"] <= 1e-3 * (1 + 1e-3), row
+    assert row["newton_per_frame"] >= 1

@@ -373,3 +373,30 @@ def test_cached_structure_tells_scenes_apart():
         A_x = jnp.sum(pattern.values(jac, s.inverse_mass) * x[pattern.nbr], axis=1)
         exact = jac.mv(s.inverse_mass[:, None] * jac.rmv(x))
         np.testing.assert_allclose(A_x, exact, rtol=0, atol=1e-12)
+
+
+def test_cg_in_float32_on_a_24x24_cloth():
+    # lineax's CG calls a step a breakdown (NaN) where alpha = r.z / p.Ap exceeds
+    # 1 / (100 eps m); in float32 a 24x24 rod cloth's first multiplier solve got
+    # there, and both RK4 and the fast projection blew up at their first step.
+    # Scaling the preconditioner (which changes no iterate) lifts it: float32
+    # rollouts hold and agree with float64.
+    with jax.enable_x64(False):
+        scene, state0 = pj.scenes.cloth(24, 24)
+        rk4 = pj.simulate(scene, state0, 0.02, 1e-3)  # raises if it blows up
+        assert rk4.q.dtype == jnp.float32
+        rod = scene.constraints[1]
+        solver = pj.FastProjection(
+            tol=1e-3 * float(rod.length.min()), substeps=5, solve_rtol=0.1
+        )
+        frame = pj.simulate(scene, state0, 2 / 60, 1 / 60, solver=solver)
+        length = jnp.linalg.norm(frame.q[:, rod.i] - frame.q[:, rod.j], axis=-1)
+        assert float(jnp.max(jnp.abs(length / rod.length - 1))) <= 1.001e-3
+    scene, state0 = pj.scenes.cloth(24, 24)
+    reference = pj.simulate(scene, state0, 0.02, 1e-3)
+    # Below the pinned first row, to float32's resolution; the first row, a
+    # nearly taut chain between the pins, is off by ~6e-4 (its acceleration by
+    # ~17% of g, as on a 16x16 before this change): the float32 Tikhonov term's
+    # bias in that nearly singular mode (test_properties' xfail, multipliers.py).
+    below = slice(24, None)
+    np.testing.assert_allclose(rk4.q[:, below], reference.q[:, below], atol=5e-6)

@@ -2,10 +2,12 @@
 
     python -m particlejax.bench.large_steps [--sizes 32 100] [--seconds 10 1]
         [--substeps 10 10] [--solve-rtol 0.1] [--repeats 1] [--strain 1e-3]
-        [--multipliers auto block-tridiagonal] [--no-rk4] [--no-mujoco] [--out DIR]
+        [--multipliers auto block-tridiagonal] [--no-rk4] [--no-mujoco] [--float32]
+        [--out DIR]
 
-For each n x n rod cloth (`pj.scenes.cloth(n, n)`, float64): `pj.FastProjection`
-at dt = 1/60 with `--substeps` sub-steps a frame, its Newton directions solved
+For each n x n rod cloth (`pj.scenes.cloth(n, n)`, float64, or float32 with
+--float32): `pj.FastProjection` at dt = 1/60 with `--substeps` sub-steps a
+frame, its Newton directions solved
 to the relative residual `--solve-rtol`, and the projection tolerance set to a
 relative rod strain of `--strain`: wall time per frame (median of the repeats,
 compile excluded), the largest rod strain at any frame, and the Newton
@@ -249,6 +251,12 @@ def main(argv=None) -> int:
     )
     p.add_argument("--no-rk4", action="store_true")
     p.add_argument("--no-mujoco", action="store_true")
+    p.add_argument(
+        "--float32",
+        action="store_true",
+        help="run particlejax in float32 (x64 off; MuJoCo computes in float64 "
+        "whatever this says); the default is float64",
+    )
     p.add_argument("--out", default="bench-results")
     args = p.parse_args(argv)
     seconds = args.seconds + args.seconds[-1:] * (len(args.sizes) - len(args.seconds))
@@ -256,10 +264,14 @@ def main(argv=None) -> int:
 
     import jax
 
-    jax.config.update("jax_enable_x64", True)
+    jax.config.update("jax_enable_x64", not args.float32)
+    dtype = "float32" if args.float32 else "float64"
     rows = []
     load = os.getloadavg()[0]
-    print(f"large steps: load average {load:.1f} on {os.cpu_count()} cores", flush=True)
+    print(
+        f"large steps: {dtype}, load average {load:.1f} on {os.cpu_count()} cores",
+        flush=True,
+    )
     for n, s, k in zip(args.sizes, seconds, subs, strict=False):
         for name in args.multipliers:
             rows.append(
@@ -281,6 +293,7 @@ def main(argv=None) -> int:
         if not args.no_rk4 and n <= 32:
             rows.append(rk4(n, args.rk4_seconds))
     result = {
+        "dtype": dtype,
         "load_average": load,
         "strain_tolerance": args.strain,
         "max_iters": args.max_iters,
