@@ -92,6 +92,7 @@ SLOW = (
     "test_implicit.py::test_spring_cloth_at_frame_rate_stretches_no_more_than_rk4_a",
     "test_large_steps.py::test_cloth_substeps_hold_the_strain_at_every_frame",
     "test_bench.py::test_stiff_springs_sensitivity_is_the_motions_derivative",
+    "test_cli.py::test_float32_run_of_a_24x24_rod_cloth",
 )
 
 

@@ -503,3 +503,15 @@ def test_a_driven_scene_reports_energy_change_not_drift(capsys):
     summary = capsys.readouterr().out
     assert "energy change" in summary and "drive does work" in summary
     assert "energy drift" not in summary
+
+
+def test_float32_run_of_a_24x24_rod_cloth(tmp_path):
+    # The CLI's default cloth integrator (the fast projection at 1/60 s) in
+    # float32 on a cloth big enough that lineax's CG once called its first
+    # multiplier solve a breakdown (the run stopped at step 1, non-finite).
+    out = command(
+        "run", "cloth", "-p", "rows=24", "-p", "cols=24", "--float32",
+        "--t1", "0.1", "--no-movie", "--no-cache",
+    )  # fmt: skip
+    assert out.returncode == 0, out.stderr
+    assert "6 steps (fast-projection" in out.stdout, out.stdout
