@@ -93,6 +93,7 @@ SLOW = (
     "test_large_steps.py::test_cloth_substeps_hold_the_strain_at_every_frame",
     "test_bench.py::test_stiff_springs_sensitivity_is_the_motions_derivative",
     "test_cli.py::test_float32_run_of_a_24x24_rod_cloth",
+    "test_bench.py::test_large_steps_bench_runs_in_float32",
 )
 
 
