@@ -212,15 +212,16 @@ def sensitivity_case(name, scene, state0, seconds, *, rk4_dt, newton_steps, log=
     frames = round(seconds / dt)
     every = round(dt / rk4_dt)
     theta, direction = _parameters()
-    runs = {f"RK4 dt {dt / every:.1e}": dict(dt0=dt / every, save_every=every)}
+    # label: (the step, pj.simulate's other options)
+    runs = {f"RK4 dt {dt / every:.1e}": (dt / every, dict(save_every=every))}
     for k in newton_steps:
         solver = pj.LinearlyImplicitEuler(linear_solve="direct", newton_steps=k)
-        runs[f"LinearlyImplicitEuler(newton_steps={k}) dt 1/60"] = dict(
-            dt0=dt, solver=solver
+        runs[f"LinearlyImplicitEuler(newton_steps={k}) dt 1/60"] = (
+            dt,
+            dict(solver=solver),
         )
     rows = []
-    for label, options in runs.items():
-        dt0 = options.pop("dt0")
+    for label, (dt0, options) in runs.items():
 
         def motion(theta, dt0=dt0, options=options):
             scaled = _scaled(scene, theta)

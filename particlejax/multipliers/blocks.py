@@ -125,7 +125,7 @@ class BlockTridiagonal(MultiplierSolver):
             return s * refined(solve_scaled, s * b, lambda y: eps * y)
 
         # The matrix-free J W J^T is what is differentiated.
-        product = functools.partial(jac.wjt, w)
+        product = functools.partial(jac.jwjt, w)
         # Differentiated implicitly: dlam = A^-1 (db - dA lam), the adjoint by the
         # same factorisation (A symmetric), never through the block Cholesky.
         return lambda b: jax.lax.custom_linear_solve(

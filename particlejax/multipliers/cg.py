@@ -95,7 +95,7 @@ class CG(MultiplierSolver):
         if self.pattern is None:
             # Matrix-free: J (W (J^T x)), a scatter and a gather per iteration.
             D = diagonal_scale(jac, w)
-            product = functools.partial(jac.wjt, w)
+            product = functools.partial(jac.jwjt, w)
             # It shapes the iterations, not the answer: no gradient through it.
             preconditioner = lx.DiagonalLinearOperator(
                 jax.lax.stop_gradient(1 / ((1 + eps) * D))
@@ -125,15 +125,17 @@ class CG(MultiplierSolver):
             lambda x: product(x) + eps * D * x, struct, lx.positive_semidefinite_tag
         )
         # lineax's CG calls a step a breakdown (NaN) where p.Ap <= 100 rcond r.z,
-        # rcond = dtype eps * m: alpha = r.z / p.Ap above 1 / (100 eps m). CG's
-        # alpha is at most 1 / lambda_min of the preconditioned operator, which
-        # the eps D term keeps above ~eps / 3; in float32 (eps 3.5e-4 against
-        # 100 eps m = 0.013 at m = 1,110) a 24x24 rod cloth's taut rows reached it
-        # on the first solve. Scaling the preconditioner by a constant changes no
-        # iterate (alpha scales by 1 / c, the directions by c) and lifts that
-        # ratio by c: c = 3000 dtype eps m / eps (1 in float64 up to ~20,000 rows).
-        boost = max(1.0, 3000 * float(jnp.finfo(b.dtype).eps) * b.shape[0] / eps)
-        preconditioner = _scaled(preconditioner, boost, struct)
+        # rcond = u m with u the dtype's epsilon (finfo): alpha = r.z / p.Ap above
+        # 1 / (100 u m). CG's alpha is at most 1 / lambda_min of the
+        # preconditioned operator, which the eps D term keeps above ~eps / 3
+        # (eps = sqrt(u), the regularisation); in float32 a 24x24 rod cloth's
+        # taut rows got there on the first solve. Scaling the preconditioner by
+        # a constant c changes no iterate (alpha by 1 / c, the directions by c)
+        # and lifts that ratio by c: c = 3000 u m / eps, so 1 in float64 up to
+        # ~20,000 rows (the operator is then left as it was).
+        boost = 3000 * float(jnp.finfo(b.dtype).eps) * b.shape[0] / eps
+        if boost > 1:
+            preconditioner = preconditioner * boost
         # eps^(5/8); tighter stalls at round-off on ill-conditioned cloths.
         tol = float(jnp.finfo(b.dtype).eps) ** 0.625
         rtol = tol if self.rtol is None else self.rtol
@@ -169,13 +171,6 @@ class CG(MultiplierSolver):
             refine.result == lx.RESULTS.successful
         )
         return x1 + dx, Info(steps, ok)
-
-
-def _scaled(operator, c: float, struct):
-    """c times the linear operator (itself where c is 1)."""
-    if c == 1.0:
-        return operator
-    return lx.FunctionLinearOperator(lambda r: c * operator.mv(r), struct)
 
 
 class ChainFactor(eqx.Module):

@@ -66,7 +66,9 @@ class Jacobian(eqx.Module):
             out = out.at[r.index].add(r.G * part[:, None, None])
         return out
 
-    def wjt(self, w: Float[Array, " n"], lam: Float[Array, " m"]) -> Float[Array, " m"]:
+    def jwjt(
+        self, w: Float[Array, " n"], lam: Float[Array, " m"]
+    ) -> Float[Array, " m"]:
         """J W J^T lam, shape (m,), matrix-free: a scatter-add and a gather, with
         W = diag(w) the inverse masses, shape (n,)."""
         return self.mv(w[:, None] * self.rmv(lam))
