@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import contextlib
+import contextvars
 import functools
 import inspect
 import operator
@@ -14,6 +16,21 @@ import numpy as np
 
 # Axes of at most this many entries are summed elementwise (`small_sum`).
 UNROLLED_SUM = 16
+# Set while a small scene's isolated step is traced (`summed_by_reduction`).
+_BY_REDUCTION = contextvars.ContextVar("particlejax_by_reduction", default=False)
+
+
+@contextlib.contextmanager
+def summed_by_reduction(on: bool = True):
+    """Within it (while tracing), `small_sum` reduces: for a small scene's steps
+    (`integrate.ISOLATED_MAX_SIZE`), where one reduction is cheaper than the
+    slices whose transposes (pads) made value-and-grad of an 8-link chain's
+    rollout about 30% slower (README, "Gradients through a rollout")."""
+    token = _BY_REDUCTION.set(on)
+    try:
+        yield
+    finally:
+        _BY_REDUCTION.reset(token)
 
 
 def small_sum(x, axes=(-1,)):
@@ -23,9 +40,11 @@ def small_sum(x, axes=(-1,)):
 
     Why: vmapped over many rods or springs, XLA's CPU reduction over a size-3 axis
     (an (m, 3) array summed over its last axis) costs several times the sum of its
-    three columns, and such sums sit in every step of a cloth."""
+    three columns, and such sums sit in every step of a cloth. Within
+    `summed_by_reduction` (a small scene's steps), always by a reduction."""
     axes = sorted(a % x.ndim for a in axes)
-    if not 0 < int(np.prod([x.shape[a] for a in axes])) <= UNROLLED_SUM:
+    few = 0 < int(np.prod([x.shape[a] for a in axes])) <= UNROLLED_SUM
+    if not few or _BY_REDUCTION.get():
         return jnp.sum(x, axis=tuple(axes))
     for a in reversed(axes):
         # Static slices (their transposes are pads), not jnp.take's gathers

@@ -25,6 +25,7 @@ import numpy as np
 import optimistix as optx
 
 from . import _checks
+from ._util import summed_by_reduction
 from .caches import once_per
 from .diagnostics import (
     blame_blowup,
@@ -482,11 +483,11 @@ def _fixed_steps(terms, solver, y0, ts, save_every, n_save, n_steps):
     state0 = solver.init(terms, t0s[0], t1s[0], y0, None)
     select = lambda p, a, b: jax.tree.map(lambda a, b: jnp.where(p, a, b), a, b)
 
+    isolated = _isolated(y0)
+
     def advance(y, state, t0, t1):
         y1, _, _, state1, _ = solver.step(terms, t0, t1, y, None, state, False)
         return y1, state1
-
-    isolated = _isolated(y0)
 
     def step(carry, t0, t1):
         y, state, alive, t_stop, taken = carry
@@ -558,7 +559,15 @@ def _fixed_steps(terms, solver, y0, ts, save_every, n_save, n_steps):
 
 
 @eqx.filter_jit
-def _rollout(
+def _rollout(*args):
+    """`_traced_rollout`; a small scene's (`_isolated`) few-coordinate sums are
+    reductions there (`_util.summed_by_reduction`), in every solver's steps."""
+    state0 = args[1]
+    with summed_by_reduction(_isolated(state0)):
+        return _traced_rollout(*args)
+
+
+def _traced_rollout(
     scene,
     state0,
     t0,

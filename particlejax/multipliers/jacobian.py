@@ -115,7 +115,9 @@ def _coupling(w, index_a, G_a, index_b, G_b):
     index_*: shape (r, k_*); G_*: shape (r, k_*, d). Returns shape (r,).
     """
     same = index_a[:, :, None] == index_b[:, None, :]  # (r, k_a, k_b)
-    dots = jnp.einsum("rad,rbd->rab", G_a, G_b)
+    # Products summed over d, not an einsum: XLA's CPU backend runs a batched
+    # dot_general as a kernel of its own, where these fuse with their neighbours.
+    dots = small_sum(G_a[:, :, None, :] * G_b[:, None, :, :])
     return jnp.sum(jnp.where(same, w[index_a][:, :, None] * dots, 0.0), axis=(1, 2))
 
 
