@@ -12,6 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from jaxpr_walk import eqns as _eqns
+from jaxpr_walk import primitives
 
 import particlejax as pj
 from particlejax import integrate
@@ -90,6 +91,29 @@ def test_isolated_steps_give_the_plain_loops_gradient(chain, monkeypatch):
     np.testing.assert_allclose(value, plain_value, rtol=1e-13)
     for a, b in zip(jax.tree.leaves(grad), jax.tree.leaves(plain_grad), strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-13)
+
+
+def _small_sums(jaxpr) -> int:
+    """The reduce_sum equations over axes of at most 16 entries together."""
+    return sum(
+        e.primitive.name == "reduce_sum"
+        and np.prod([e.invars[0].aval.shape[a] for a in e.params["axes"]]) <= 16
+        for e in _eqns(jaxpr)
+    )
+
+
+def test_small_scene_sums_coordinates_by_reductions(chain, monkeypatch):
+    """A small scene's steps sum a rod's few coordinates by one reduction each
+    and couple the tridiagonal's rows without a dot_general (on a CPU each a
+    kernel of its own; README, "Gradients through a rollout"); a larger state
+    (here: past ISOLATED_MAX_SIZE) sums them entry by entry, as cloths do."""
+    loss, diff, _ = chain
+    jaxpr = jax.make_jaxpr(loss)(diff).jaxpr
+    assert primitives(jaxpr)["dot_general"] == 0
+    monkeypatch.setattr(integrate, "ISOLATED_MAX_SIZE", 0)
+    jax.clear_caches()
+    plain = _small_sums(jax.make_jaxpr(loss)(diff).jaxpr)  # the loss's, checks'
+    assert jax.default_backend() != "cpu" or _small_sums(jaxpr) > plain + 4
 
 
 def test_large_state_keeps_the_plain_loop():
