@@ -35,6 +35,7 @@ SLOW = (
     "test_implicit.py::test_direct_solve_agrees_with_cg",
     "test_implicit.py::test_fit_takes_the_direct_solve_and_recovers_ks",
     "test_bench.py::test_stiff_springs_gradients_agree_with_central_differences",
+    "test_bench.py::test_gradient_bench_reports_the_best_of_fresh_processes",
     "test_block_tridiagonal.py::test_gradient_reuses_the_factorisation",
     "test_large_steps.py::test_rattle_gradients_match_central_differences",
     "test_large_steps.py::test_rattle_blow_up_is_reported_not_a_nan_gradient",

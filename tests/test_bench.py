@@ -369,3 +369,20 @@ def test_large_steps_bench_runs_in_float32(tmp_path):
     (row,) = result["rows"]
     assert row["completed"] and row["max_strain"] <= 1e-3 * (1 + 1e-3), row
     assert row["newton_per_frame"] >= 1
+
+
+def test_gradient_bench_reports_the_best_of_fresh_processes(tmp_path):
+    """`bench.gradients` with --processes 2: each mode measured in two fresh
+    interpreters, the faster one reported, both recorded; a finite gradient and
+    the ratio of the reported times."""
+    from particlejax.bench import gradients
+
+    out = tmp_path / "g.json"
+    argv = ["--cases", "chain8", "--steps", "20", "--repeats", "1"]
+    gradients.main([*argv, "--processes", "2", "--out", str(out)])
+    (row,) = json.loads(out.read_text())["rows"]
+    for mode in ("forward", "grad"):
+        times = row[mode]["all_seconds"]
+        assert len(times) == 2 and row[mode]["seconds"] == min(times)
+    assert row["grad"]["finite"]
+    assert row["ratio"] == row["grad"]["seconds"] / row["forward"]["seconds"]

@@ -1,7 +1,8 @@
 """Memory and time of gradients through long rollouts.
 
     python -m particlejax.bench.gradients [--steps 1000 10000 100000]
-        [--cases chain8 cloth10 mjx] [--mjx-steps 20 100] [--diffrax] [--out FILE]
+        [--cases chain8 cloth10 mjx] [--mjx-steps 20 100] [--diffrax]
+        [--processes K] [--out FILE]
 
 Cases (float64, dt = 1e-3, RK4, the loss on 100 saved frames: save_every = T / 100,
 so the saved rows are the same at every T and what grows is the adjoint's memory):
@@ -23,7 +24,8 @@ For each case and number of steps T, one fresh subprocess per mode measures
 - diffrax (with --diffrax): the same gradient through
   diffrax.RecursiveCheckpointAdjoint, the path an explicit adjoint= takes;
 
-reporting the best wall time of a few runs after compilation, the process's peak
+reporting the best wall time of a few runs after compilation (with --processes K:
+the best of K fresh processes per mode), the process's peak
 resident memory (ru_maxrss: the process is fresh, so this is this mode's peak, the
 interpreter and XLA runtime included), and XLA's own account of the compiled
 program (`memory_analysis()`: temporary buffers, where checkpoints live).
@@ -139,6 +141,16 @@ def _worker(case: str, steps: int, mode: str, repeats: int) -> dict:
     }
 
 
+def _best(case: str, steps: int, mode: str, repeats: int, processes: int) -> dict:
+    """The fastest of `processes` measurements, each in a fresh interpreter: on
+    this CPU a process runs the same compiled rollout at one of two speeds (up to
+    ~1.7x apart, forward and gradient alike, whatever its core), so the best of
+    one process's repeats alone is not reproducible."""
+    runs = [_run(case, steps, mode, repeats) for _ in range(processes)]
+    best = min(runs, key=lambda r: r.get("seconds", 0.0))
+    return {**best, "all_seconds": [r.get("seconds") for r in runs]}
+
+
 def _run(case: str, steps: int, mode: str, repeats: int) -> dict:
     """One measurement in a fresh interpreter, so ru_maxrss is its own peak."""
     cmd = [
@@ -174,6 +186,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--cases", nargs="+", choices=CASES, default=list(CASES))
     p.add_argument("--repeats", type=int, default=3, help="timed runs per mode")
     p.add_argument(
+        "--processes",
+        type=int,
+        default=1,
+        help="fresh processes per mode, the fastest reported (default 1)",
+    )
+    p.add_argument(
         "--diffrax",
         action="store_true",
         help="also the gradient through diffrax.RecursiveCheckpointAdjoint",
@@ -207,11 +225,11 @@ def main(argv: list[str] | None = None) -> int:
                 f"mjx: --mjx-steps {' '.join(f'{int(k)}' for k in counts)}, not --steps"
             )
         for steps in (int(s) for s in counts):
-            fwd = _run(case, steps, "forward", args.repeats)
+            fwd = _best(case, steps, "forward", args.repeats, args.processes)
             if fwd.get("skipped"):
                 print(f"{case}: skipped (mujoco.mjx does not import)", flush=True)
                 break
-            grad = _run(case, steps, "grad", args.repeats)
+            grad = _best(case, steps, "grad", args.repeats, args.processes)
             row = {
                 "case": case,
                 "steps": steps,
@@ -226,7 +244,7 @@ def main(argv: list[str] | None = None) -> int:
                 f"| ratio {row['ratio']:5.2f}"
             )
             if args.diffrax and case != "mjx":
-                ref = _run(case, steps, "diffrax", args.repeats)
+                ref = _best(case, steps, "diffrax", args.repeats, args.processes)
                 row["diffrax"] = ref
                 line += (
                     f" | diffrax adjoint {ref['seconds']:7.3f} s "
