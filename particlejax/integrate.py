@@ -669,6 +669,30 @@ _KEEP = (
 )
 
 
+def _failure_hint(solver) -> str:
+    """What to try when `solver`'s own solves fail (a solver failure), or ''."""
+    from .integrators import RATTLE, FastProjection, LinearlyImplicitEuler
+
+    name = type(solver).__name__
+    if isinstance(solver, LinearlyImplicitEuler):
+        return (
+            f"pj.{name}: a step's linear solve or its constraint projection did not "
+            "converge. The iterative solve (CG or GMRES: taken where the scene's "
+            "indices are traced, as in a scene passed through jax.jit, or where "
+            "rtol, atol or max_steps is given) stalls above its rtol on stiff "
+            "springs in float32 (its accuracy floor is about the condition number "
+            "times eps): use float64, the direct solve (close over a concrete scene "
+            "instead of passing it through jax.jit), or a looser rtol. "
+        )
+    if isinstance(solver, (RATTLE, FastProjection)):
+        return (
+            f"pj.{name}: the projection onto the constraints did not reach tol "
+            "within max_iters Newton iterations: raise max_iters or substeps, or "
+            "take a smaller dt (README, 'Large steps'). "
+        )
+    return ""
+
+
 class _Plan(eqx.Module):
     """What a rollout runs, checked and resolved once: the scene with its multiplier
     solver chosen, the start state, the ODE solver and step-size controller, the
@@ -949,6 +973,8 @@ def simulate(
             blame = (
                 blame_blowup(plan.scene, traj, dt) if status.code == NONFINITE else ""
             )
+            if status.code == SOLVER_FAILED:
+                blame = _failure_hint(plan.solver)
             raise SimulationError(f"{status.describe(dt)}. {blame}{_KEEP}")
         return traj
     # Inside a trace the time is not known, the outcome is: its own message.
@@ -957,9 +983,15 @@ def simulate(
         status.code != OK,
         status.code,
         [
-            f"particlejax.simulate: {reason}; a smaller dt or an implicit solver "
-            "such as diffrax.Kvaerno5() may help. Call with throw=False to get the "
-            "time and the trajectory up to the failure."
-            for reason in REASONS.values()
+            f"particlejax.simulate: {reason}; "
+            + (
+                _failure_hint(plan.solver)
+                if code == SOLVER_FAILED and _failure_hint(plan.solver)
+                else "a smaller dt or an implicit solver such as diffrax.Kvaerno5() "
+                "may help. "
+            )
+            + "Call with throw=False to get the time and the trajectory up to the "
+            "failure."
+            for code, reason in REASONS.items()
         ],
     )

@@ -33,6 +33,7 @@ SLOW = (
     "test_implicit.py::test_save_every_ensemble_and_float32",
     "test_implicit.py::test_gradients_match_central_differences",
     "test_implicit.py::test_direct_solve_agrees_with_cg",
+    "test_implicit.py::test_float32_iterative_stall_says_what_to_try",
     "test_implicit.py::test_fit_takes_the_direct_solve_and_recovers_ks",
     "test_bench.py::test_stiff_springs_gradients_agree_with_central_differences",
     "test_bench.py::test_gradient_bench_reports_the_best_of_fresh_processes",

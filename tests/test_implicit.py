@@ -9,6 +9,7 @@ ensemble, float32, the CLI) working unchanged. float64 unless said.
 import functools
 import math
 import sys
+import warnings
 
 import equinox as eqx
 import jax
@@ -415,3 +416,31 @@ def test_the_cli_runs_it():
 
 if __name__ == "__main__":
     sys.exit(pytest.main([__file__, "-q", "-n", "0"]))
+
+
+def test_float32_iterative_stall_says_what_to_try():
+    """A stiff spring cloth in float32 through the iterative solve stalls above
+    its rtol at the first step (the solve's accuracy floor is about cond * eps):
+    the error names the time and says what to try, eagerly and under jax.jit,
+    where a scene passed in as an argument takes the iterative solve by default."""
+    with jax.enable_x64(False):
+        scene, s0 = pj.scenes.cloth(16, 16, links="springs", ks=1e5)
+        solver = pj.LinearlyImplicitEuler(linear_solve="iterative")
+        with pytest.raises(
+            pj.SimulationError, match=r"(?s)t = 0\.0166667.*float32.*direct solve"
+        ):
+            pj.simulate(scene, s0, 1 / 30, 1 / 60, solver=solver)
+        run = jax.jit(
+            lambda sc: (
+                pj.simulate(sc, s0, 1 / 30, 1 / 60, solver=pj.LinearlyImplicitEuler()).q
+            )
+        )
+        # (It warns of the traced scene too, once a process.)
+        with (
+            warnings.catch_warnings(),
+            pytest.raises(
+                Exception, match=r"(?s)LinearlyImplicitEuler.*float32.*direct solve"
+            ),
+        ):
+            warnings.simplefilter("ignore", UserWarning)
+            run(scene)
