@@ -16,13 +16,13 @@ import numpy as np
 
 # Axes of at most this many entries are summed elementwise (`small_sum`).
 UNROLLED_SUM = 16
-# Set while a small scene's isolated step is traced (`summed_by_reduction`).
+# Set while a small scene's rollout is traced (`summed_by_reduction`).
 _BY_REDUCTION = contextvars.ContextVar("particlejax_by_reduction", default=False)
 
 
 @contextlib.contextmanager
 def summed_by_reduction(on: bool = True):
-    """Within it (while tracing), `small_sum` reduces: for a small scene's steps
+    """Within it (while tracing), `small_sum` reduces: for a small scene's rollout
     (`integrate.ISOLATED_MAX_SIZE`), where one reduction is cheaper than the
     slices whose transposes (pads) made value-and-grad of an 8-link chain's
     rollout about 30% slower (README, "Gradients through a rollout")."""

@@ -483,11 +483,11 @@ def _fixed_steps(terms, solver, y0, ts, save_every, n_save, n_steps):
     state0 = solver.init(terms, t0s[0], t1s[0], y0, None)
     select = lambda p, a, b: jax.tree.map(lambda a, b: jnp.where(p, a, b), a, b)
 
-    isolated = _isolated(y0)
-
     def advance(y, state, t0, t1):
         y1, _, _, state1, _ = solver.step(terms, t0, t1, y, None, state, False)
         return y1, state1
+
+    isolated = _isolated(y0)
 
     def step(carry, t0, t1):
         y, state, alive, t_stop, taken = carry
@@ -666,6 +666,11 @@ def _code(result) -> jax.Array:
 _KEEP = (
     "Pass throw=False to keep the trajectory up to the failure "
     "(trajectory.completed())."
+)
+
+
+_EXPLICIT_HINT = (
+    "a smaller dt or an implicit solver such as diffrax.Kvaerno5() may help. "
 )
 
 
@@ -978,18 +983,14 @@ def simulate(
             raise SimulationError(f"{status.describe(dt)}. {blame}{_KEEP}")
         return traj
     # Inside a trace the time is not known, the outcome is: its own message.
+    hint = _failure_hint(plan.solver) or _EXPLICIT_HINT
     return eqx.branched_error_if(
         traj,
         status.code != OK,
         status.code,
         [
             f"particlejax.simulate: {reason}; "
-            + (
-                _failure_hint(plan.solver)
-                if code == SOLVER_FAILED and _failure_hint(plan.solver)
-                else "a smaller dt or an implicit solver such as diffrax.Kvaerno5() "
-                "may help. "
-            )
+            + (hint if code == SOLVER_FAILED else _EXPLICIT_HINT)
             + "Call with throw=False to get the time and the trajectory up to the "
             "failure."
             for code, reason in REASONS.items()
