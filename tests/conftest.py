@@ -96,6 +96,17 @@ SLOW = (
     "test_bench.py::test_stiff_springs_sensitivity_is_the_motions_derivative",
     "test_cli.py::test_float32_run_of_a_24x24_rod_cloth",
     "test_bench.py::test_large_steps_bench_runs_in_float32",
+    # Over ~11 s each (the same durations): the README's command took 9:21 in a
+    # fresh-clone .ci/run on 2026-12-24, when this machine ran ~1.5x slow (MuJoCo's
+    # 8-link chain 15.8 against 10.4 us a step the day before).
+    "test_readme.py::test_readme_examples_run_in_float32",
+    "test_distributed.py::test_readme_recipe_equals_one_process_bit_for_bit",
+    "test_large_steps.py::test_throw_false_reports_a_projection_that_does_not_conve",
+    "test_multipliers.py::test_cg_on_a_chain_converges_at_once_with_the_chain_preco",
+    "test_gradient_cost.py::test_isolated_steps_stop_at_a_blow_up_as_the_plain_loop",
+    "test_call_overhead.py::test_what_is_remembered_goes_with_its_objects",
+    "test_large_steps.py::test_pendulum_at_a_large_step_rattle_holds_where_rk4_blow",
+    "test_gradients.py::test_gradient_with_respect_to_a_wire_parameter_from_a_fixed",
 )
 
 
