@@ -24,8 +24,8 @@ _BY_REDUCTION = contextvars.ContextVar("particlejax_by_reduction", default=False
 def summed_by_reduction(on: bool = True):
     """Within it (while tracing), `small_sum` reduces: for a small scene's rollout
     (`integrate.ISOLATED_MAX_SIZE`), where one reduction is cheaper than the
-    slices whose transposes (pads) made value-and-grad of an 8-link chain's
-    rollout about 30% slower (README, "Gradients through a rollout")."""
+    slices, whose transposes (pads) slowed value-and-grad of an 8-link chain's
+    rollout (README, "Gradients through a rollout")."""
     token = _BY_REDUCTION.set(on)
     try:
         yield

@@ -559,12 +559,11 @@ def _fixed_steps(terms, solver, y0, ts, save_every, n_save, n_steps):
 
 
 @eqx.filter_jit
-def _rollout(*args):
+def _rollout(scene, state0, *options):
     """`_traced_rollout`; a small scene's (`_isolated`) few-coordinate sums are
     reductions there (`_util.summed_by_reduction`), in every solver's steps."""
-    state0 = args[1]
     with summed_by_reduction(_isolated(state0)):
-        return _traced_rollout(*args)
+        return _traced_rollout(scene, state0, *options)
 
 
 def _traced_rollout(

@@ -143,9 +143,9 @@ def _worker(case: str, steps: int, mode: str, repeats: int) -> dict:
 
 def _best(case: str, steps: int, mode: str, repeats: int, processes: int) -> dict:
     """The fastest of `processes` measurements, each in a fresh interpreter: on
-    this CPU a process runs the same compiled rollout at one of two speeds (up to
-    ~1.7x apart, forward and gradient alike, whatever its core), so the best of
-    one process's repeats alone is not reproducible."""
+    this CPU a process runs the same compiled rollout at one of two speeds
+    (forward and gradient alike, whatever its core; README, "Gradients through a
+    rollout"), so the best of one process's repeats alone is not reproducible."""
     runs = [_run(case, steps, mode, repeats) for _ in range(processes)]
     best = min(runs, key=lambda r: r.get("seconds", 0.0))
     return {**best, "all_seconds": [r.get("seconds") for r in runs]}
